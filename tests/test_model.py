@@ -1,0 +1,142 @@
+"""URDF -> Pinocchio model, the CasADi twin and the observation map."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from robot import URDF_PATH
+from toolkit.errors import QuadloadError
+from toolkit.model import load_model
+from toolkit.plant import MultibodyPlant
+from toolkit.state import OBS
+from toolkit.twin import build_twin
+
+
+def random_state(rng, lay, n_rotor=True):
+    y = np.zeros(lay.state.size)
+    y[: lay.nq] = rng.uniform(-1.0, 1.0, lay.nq)
+    y[lay.alpha], y[lay.beta] = rng.uniform(-1.2, 1.2, 2)
+    y[lay.cable] = rng.uniform(0.3, 1.5)
+    y[lay.pitch] = rng.uniform(-1.2, 1.2)
+    y[lay.nq: lay.nq + lay.nv] = rng.normal(0.0, 1.0, lay.nv)
+    y[lay.state.rotor] = rng.uniform(0.0, 4.5, 4)
+    return y
+
+
+def test_layout_is_the_papers_coordinates(system):
+    lay = system.model.layout
+    pm = system.model.pin_model
+    assert pm.nq == pm.nv == 9
+    assert {pm.names[j] for j in range(1, pm.njoints)} == {"root_joint", "swing_alpha", "swing_beta", "cable", "yaw", "pitch", "roll"}
+    assert sorted([lay.pos.start, lay.pos.start + 1, lay.pos.start + 2, lay.alpha, lay.beta, lay.cable, lay.roll, lay.pitch, lay.yaw]) == list(range(9))
+
+
+def test_urdf_masses_match_params(system, params):
+    pm = system.model.pin_model
+    assert pm.inertias[system.model.quad_joint].mass == pytest.approx(params.quad_mass, rel=1e-12)
+    assert pm.inertias[system.model.payload_joint].mass == pytest.approx(params.payload_mass, rel=1e-12)
+    total = sum(pm.inertias[j].mass for j in range(pm.njoints))
+    assert total == pytest.approx(params.total_mass, rel=1e-12)
+
+
+def test_overrides_reach_the_model(params):
+    p = params.with_overrides({"payload.mass": 0.12, "quad.inertia_zz": 0.02})
+    m = load_model(p)
+    assert m.pin_model.inertias[m.payload_joint].mass == pytest.approx(0.12)
+    assert m.pin_model.inertias[m.quad_joint].inertia[2, 2] == pytest.approx(0.02)
+
+
+def test_urdf_edited_without_params_is_an_error(tmp_path):
+    text = URDF_PATH.read_text().replace('<mass value="0.08"/>', '<mass value="0.09"/>')
+    bad = tmp_path / "bad.urdf"
+    bad.write_text(text)
+    with pytest.raises(QuadloadError, match="payload.mass = 0.09 but params.toml says 0.08"):
+        load_model(urdf_path=bad)
+
+
+def test_missing_and_malformed_urdf(tmp_path):
+    with pytest.raises(QuadloadError, match="not found"):
+        load_model(urdf_path=tmp_path / "nope.urdf")
+    bad = tmp_path / "broken.urdf"
+    bad.write_text("<robot name='x'><link name='a'>")
+    with pytest.raises(QuadloadError, match="could not be parsed"):
+        load_model(urdf_path=bad)
+    wrong = tmp_path / "wrong.urdf"
+    wrong.write_text(URDF_PATH.read_text().replace('name="cable" type="prismatic"', 'name="cable" type="revolute"'))
+    with pytest.raises(QuadloadError, match="joint 'cable'"):
+        load_model(urdf_path=wrong)
+
+
+def test_twin_matches_pinocchio_aba(system, rng):
+    """qdd = f(q, v, tau, fext) of the generated twin vs pin.aba at 60 seeded states: <= 1e-9."""
+    pm = system.model.pin_model
+    data = pm.createData()
+    twin = build_twin(pm)
+    worst = 0.0
+    for _ in range(60):
+        q = rng.uniform(-1.2, 1.2, pm.nq)
+        q[system.model.layout.cable] = rng.uniform(0.2, 1.5)
+        v, tau = rng.normal(size=pm.nv), rng.normal(size=pm.nv)
+        F = rng.normal(size=(6, pm.njoints - 1))
+        fext = pin.StdVec_Force()
+        fext.append(pin.Force.Zero())
+        for j in range(1, pm.njoints):
+            fext.append(pin.Force(F[:, j - 1]))
+        ref = pin.aba(pm, data, q, v, tau, fext)
+        got = np.asarray(twin.qdd(q, v, tau, F)).ravel()
+        worst = max(worst, np.abs(ref - got).max())
+    assert worst <= 1e-9
+
+
+def test_twin_plant_step_matches_pin_plant(system, rng):
+    lay = system.model.layout
+    worst = 0.0
+    for _ in range(50):
+        y = random_state(rng, lay)
+        cmd = rng.uniform(0.0, 4.5, 4)
+        dq, dp = rng.normal(size=3), rng.normal(size=3)
+        a = system.plant.step(y, cmd, dq, dp)
+        b = np.asarray(system.twin.step(y, cmd, dq, dp)).ravel()
+        c = system.plant.derivative(y, cmd, dq, dp)
+        d = np.asarray(system.twin.ode(y, cmd, dq, dp)).ravel()
+        worst = max(worst, np.abs(a - b).max(), np.abs(c - d).max())
+    assert worst <= 1e-9
+
+
+def test_observation_from_geometry(system, rng):
+    """The observation map works from world-frame positions; on this tree it must equal the joints,
+    and the payload position must equal Pinocchio's forward kinematics."""
+    lay = system.model.layout
+    for _ in range(30):
+        y = random_state(rng, lay)
+        y[lay.alpha], y[lay.beta] = rng.uniform(-1.4, 1.4, 2)
+        obs = np.asarray(system.twin.observe(y)).ravel()
+        v = y[lay.nq:]
+        np.testing.assert_allclose(obs[OBS.R_b], y[lay.pos], atol=1e-12)
+        np.testing.assert_allclose(obs[OBS.R_b_dot], v[lay.pos], atol=1e-12)
+        np.testing.assert_allclose(obs[OBS.euler], y[lay.euler], atol=1e-10)
+        np.testing.assert_allclose(obs[OBS.euler_dot], v[lay.euler], atol=1e-9)
+        for name in ("alpha", "beta"):
+            assert obs[getattr(OBS, name)] == pytest.approx(y[getattr(lay, name)], abs=1e-10)
+            assert obs[getattr(OBS, name + "_dot")] == pytest.approx(v[getattr(lay, name)], abs=1e-9)
+        assert obs[OBS.L] == pytest.approx(y[lay.cable], abs=1e-12)
+        assert obs[OBS.L_dot] == pytest.approx(v[lay.cable], abs=1e-10)
+        ph, vh = system.plant.payload_kinematics(y)
+        p2, v2 = system.twin.payload(y)
+        np.testing.assert_allclose(np.asarray(p2).ravel(), ph, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(v2).ravel(), vh, atol=1e-12)
+        d = ph - y[lay.pos]
+        a, b = y[lay.alpha], y[lay.beta]
+        eta = np.array([np.sin(a) * np.cos(b), np.sin(b), -np.cos(a) * np.cos(b)])
+        np.testing.assert_allclose(d, y[lay.cable] * eta, atol=1e-12)  # the paper's eta (eq. 7)
+
+
+def test_payload_point_mass_regularisation_is_small(params):
+    """The regularising payload inertia (1e-12 kg m^2) changes accelerations by < 1e-8 relative."""
+    plants = [MultibodyPlant(load_model(p)) for p in (params, params.with_overrides({"payload.inertia": 1e-16}))]
+    lay = plants[0].layout
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        y = random_state(rng, lay)
+        a0, a1 = (pl.derivative(y, np.zeros(4))[lay.nq:lay.nq + lay.nv] for pl in plants)
+        np.testing.assert_allclose(a0, a1, rtol=1e-8, atol=1e-10)

@@ -1,0 +1,191 @@
+"""Physics of the multibody plant, each against an independent computation."""
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from toolkit.design_model import DesignModel
+from toolkit.model import load_model
+from toolkit.plant import MultibodyPlant, cable_tension
+from toolkit.state import DESIGN
+
+
+def test_hover_is_an_equilibrium(system, params):
+    """Rotors summing to (M+m) g, cable at its static stretch: zero acceleration (<= 1e-9)."""
+    y = system.plant.hover_state(position=(1.0, -2.0, 3.0), yaw=0.7)
+    lay = system.model.layout
+    ydot = system.plant.derivative(y, y[lay.state.rotor])
+    assert np.abs(ydot).max() <= 1e-9
+    assert system.plant.tension(y) == pytest.approx(params.payload_mass * params.gravity, rel=1e-12)
+
+
+def test_rk4_step_converges_to_the_reference_integrator(system, rng):
+    """The buffered RK4 step (CasADi glue + pin.aba) vs DOP853 on plain pin.aba: 0.5 s of a
+    swinging, stretching, disturbed motion agree to 1e-7 at 1 kHz; halving h cuts the error ~16x."""
+    lay = system.model.layout
+    y0 = system.plant.hover_state()
+    y0[lay.alpha], y0[lay.beta] = 0.4, -0.2
+    y0[lay.nq + lay.cable] = 0.05  # stays taut: RK4 order needs a smooth force
+    y0[lay.nq + lay.roll] = 0.5
+    cmd = np.array([1.90, 1.88, 1.86, 1.87])  # near hover: the cable stays taut (T > 0.37 N)
+    dq, dp = np.array([0.2, -0.1, 0.0]), np.array([0.0, 0.3, 0.1])
+    ref = system.plant.integrate_reference(y0, cmd, 0.5, dq, dp).y[:, -1]
+    errs = []
+    for h in (1e-3, 5e-4):
+        plant = MultibodyPlant(system.model, h)
+        y = y0.copy()
+        for _ in range(int(round(0.5 / h))):
+            y = plant.step(y, cmd, dq, dp)
+        errs.append(np.abs(y - ref).max())
+    assert errs[0] <= 1e-7
+    assert errs[0] / errs[1] > 8.0
+
+
+def _reduced_rigid(system, length):
+    """The URDF model with the cable joint locked at ``length``: the rigid-cable multibody."""
+    pm = system.model.pin_model
+    qref = pin.neutral(pm)
+    qref[system.model.layout.cable] = length
+    red = pin.buildReducedModel(pm, [system.model.cable_joint], qref)
+    return red
+
+
+def test_design_model_matches_rigid_multibody(system, params, rng):
+    """Design model (paper eqs. 9-11) vs the multibody with the cable locked (rigid variant), a
+    force at the quad's centre with zero torque: R_b'', alpha'', beta'' agree to 1e-6, and the
+    tension formula (eq. 10) agrees with the payload's equation of motion."""
+    L = params.static_cable_length
+    red = _reduced_rigid(system, L)
+    data = red.createData()
+    iq = {name: red.idx_qs[red.getJointId(name)] for name in ("root_joint", "swing_alpha", "swing_beta", "roll", "pitch", "yaw")}
+    dm = system.design
+    p = DesignModel.params_vector(params, L)
+    quad_j, payload_frame = red.getJointId("roll"), red.getFrameId("payload")
+    worst_acc = worst_T = worst_perp = 0.0
+    for _ in range(60):
+        q = np.zeros(red.nq)
+        v = rng.normal(0.0, 1.0, red.nv)
+        q[iq["root_joint"]:iq["root_joint"] + 3] = rng.normal(size=3)
+        a, b = rng.uniform(-1.2, 1.2, 2)
+        q[iq["swing_alpha"]], q[iq["swing_beta"]] = a, b
+        for name in ("roll", "pitch", "yaw"):
+            q[iq[name]] = rng.uniform(-0.8, 0.8)
+        F = rng.normal(0.0, 5.0, 3) + np.array([0, 0, 7.0])
+        pin.forwardKinematics(red, data, q)
+        fext = pin.StdVec_Force()
+        for _ in range(red.njoints):
+            fext.append(pin.Force.Zero())
+        fext[quad_j] = pin.Force(np.concatenate([data.oMi[quad_j].rotation.T @ F, np.zeros(3)]))
+        acc = pin.aba(red, data, q, v, np.zeros(red.nv), fext)
+        x = np.zeros(DESIGN.size)
+        r = iq["root_joint"]
+        x[DESIGN.R_b], x[DESIGN.R_b_dot] = q[r:r + 3], v[r:r + 3]
+        x[DESIGN.alpha], x[DESIGN.beta] = a, b
+        x[DESIGN.alpha_dot], x[DESIGN.beta_dot] = v[iq["swing_alpha"]], v[iq["swing_beta"]]
+        xdot = np.asarray(dm.f(x, F, p)).ravel()
+        got = np.concatenate([acc[r:r + 3], [acc[iq["swing_alpha"]], acc[iq["swing_beta"]]]])
+        want = np.concatenate([xdot[DESIGN.R_b_dot], [xdot[DESIGN.alpha_dot], xdot[DESIGN.beta_dot]]])
+        worst_acc = max(worst_acc, np.abs(got - want).max())
+        # payload equation of motion: m R_h'' = -T eta - m g e3
+        pin.forwardKinematics(red, data, q, v, acc)
+        pin.updateFramePlacements(red, data)
+        acc_h = pin.getFrameClassicalAcceleration(red, data, payload_frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).linear
+        eta = np.array([math.sin(a) * math.cos(b), math.sin(b), -math.cos(a) * math.cos(b)])
+        residual = params.payload_mass * (acc_h + np.array([0, 0, params.gravity]))
+        T_eom = -eta @ residual
+        worst_T = max(worst_T, abs(T_eom - float(dm.tension(x, F, p))))
+        worst_perp = max(worst_perp, np.abs(residual + T_eom * eta).max())
+    assert worst_acc <= 1e-6
+    assert worst_T <= 1e-6
+    assert worst_perp <= 1e-6
+
+
+def test_energy_is_conserved_rotors_off_taut_whirl(params):
+    """Rotors off, no cable damping, the payload whirling about the quad (taut by centripetal
+    force) in free fall: 10 s of RK4 at 1 kHz keep total energy (kinetic + gravity + spring)
+    within 1e-6 of the internal motion's energy (a stricter scale than the total)."""
+    p = params.with_overrides({"cable.damping": 0.0})
+    plant = MultibodyPlant(load_model(p), 1e-3)
+    lay = plant.layout
+    omega = 2 * math.pi  # 1 rev/s in the x-z plane
+    mu = p.quad_mass * p.payload_mass / p.total_mass
+    # steady stretch: k (l - L0) = mu l omega^2
+    l = p.cable_stiffness * p.cable_rest_length / (p.cable_stiffness - mu * omega**2)
+    y = np.zeros(lay.state.size)
+    y[lay.cable] = l
+    y[lay.nq + lay.alpha] = omega
+    # quad velocity so that the centre of mass does not move sideways: v_b = -m/(M+m) l omega eta_alpha
+    y[lay.nq + lay.pos.start] = -p.payload_mass / p.total_mass * l * omega
+    internal = 0.5 * mu * (l * omega) ** 2 + 0.5 * p.cable_stiffness * (l - p.cable_rest_length) ** 2
+    e0 = plant.energy(y)
+    worst = 0.0
+    for _ in range(10_000):
+        y = plant.step(y, np.zeros(4))
+        worst = max(worst, abs(plant.energy(y) - e0))
+        assert plant.tension(y) > 0.0
+    assert worst / internal <= 1e-6
+    assert worst / abs(e0) <= 1e-6
+
+
+def test_slack_cable_is_ballistic_then_catches(params):
+    """Payload thrown upward (and sideways) relative to a quad held by M g of thrust: while the
+    cable is slack it follows p0 + v0 t - g t^2/2 e3 to 1e-6; then the cable catches it."""
+    plant = MultibodyPlant(load_model(params), 1e-3)
+    lay = plant.layout
+    y = np.zeros(lay.state.size)
+    y[lay.cable] = params.cable_rest_length  # exactly unstretched: no tension
+    y[lay.nq + lay.cable] = -1.5  # shortening at 1.5 m/s: the payload moves up
+    y[lay.nq + lay.alpha] = 0.8  # and sideways
+    hold = np.full(4, params.quad_mass * params.gravity / 4)
+    y[lay.state.rotor] = hold
+    p0, v0 = plant.payload_kinematics(y)
+    worst, slack_steps, caught = 0.0, 0, False
+    t = 0.0
+    for _ in range(1500):
+        y = plant.step(y, hold)
+        t += plant.dt
+        ph, _ = plant.payload_kinematics(y)
+        if y[lay.cable] < params.cable_rest_length and not caught:
+            slack_steps += 1
+            want = p0 + v0 * t - 0.5 * params.gravity * t**2 * np.array([0, 0, 1.0])
+            worst = max(worst, np.abs(ph - want).max())
+            np.testing.assert_allclose(y[lay.pos], 0.0, atol=1e-9)
+        elif slack_steps:
+            caught = caught or plant.tension(y) > 0.0
+    assert slack_steps > 200
+    assert worst <= 1e-6
+    assert caught
+
+
+def test_linear_momentum_balance(system, params):
+    """Along a closed-loop run: d/dt (M v_b + m v_h) = thrust R e3 - (M+m) g e3, to 1 % of weight."""
+    from toolkit.run import run_scenario
+    from toolkit.scenario import load_scenario
+
+    sc = load_scenario("swing", ["duration_s=2.0", "initial.swing=0.4,-0.3"])
+    traj = run_scenario(sc, "hover", system)
+    mom = params.quad_mass * traj.quad_velocity + params.payload_mass * traj.payload_velocity
+    dt = traj.t[1] - traj.t[0]
+    dmom = (mom[2:] - mom[:-2]) / (2 * dt)
+    f = traj.rotor_thrust.sum(axis=1)
+    e = traj.quad_euler
+    # body z axis of R = Rz(psi) Ry(theta) Rx(phi)
+    z_axis = np.stack([
+        np.cos(e[:, 2]) * np.sin(e[:, 1]) * np.cos(e[:, 0]) + np.sin(e[:, 2]) * np.sin(e[:, 0]),
+        np.sin(e[:, 2]) * np.sin(e[:, 1]) * np.cos(e[:, 0]) - np.cos(e[:, 2]) * np.sin(e[:, 0]),
+        np.cos(e[:, 1]) * np.cos(e[:, 0]),
+    ], axis=1)
+    net = f[:, None] * z_axis - np.array([0, 0, params.total_mass * params.gravity])
+    weight = params.total_mass * params.gravity
+    assert np.abs(dmom - net[1:-1]).max() <= 0.01 * weight
+    assert np.abs(traj.alpha).max() > 0.3  # the payload really swung
+
+
+def test_cable_tension_law(params):
+    L0, k, c = params.cable_rest_length, params.cable_stiffness, params.cable_damping
+    assert cable_tension(params, L0 - 0.01, 5.0) == 0.0  # slack
+    assert cable_tension(params, L0 + 0.01, 0.0) == pytest.approx(k * 0.01)
+    assert cable_tension(params, L0 + 0.001, -10.0) == 0.0  # a cable cannot push
+    assert cable_tension(params, L0 + 0.01, 0.5) == pytest.approx(k * 0.01 + c * 0.5)

@@ -1,0 +1,104 @@
+"""Benchmarks (``quadload bench ...``): medians over repeats, side by side with a baseline.
+
+``plant``: steps per second of the plant alone over ``--seconds`` of simulated time at 1 kHz,
+for (a) a naive NumPy RK4 around ``pin.aba`` (the baseline), (b) the buffered ``pin.aba`` step
+the simulator uses, (c) the CasADi twin's step called per step from Python (plain call), and
+(d) the same through a preallocated CasADi buffer.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPEATS = 5
+
+
+def _median_step_time(step, y0: np.ndarray, n: int) -> float:
+    times = []
+    for _ in range(REPEATS):
+        y = y0.copy()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            y = step(y)
+        times.append((time.perf_counter() - t0) / n)
+    return statistics.median(times)
+
+
+def bench_plant(seconds: float = 30.0) -> dict[str, float]:
+    from toolkit.params import load_plant_params
+    from toolkit.system import build_system
+
+    system = build_system(load_plant_params(), 1e-3)
+    plant, twin = system.plant, system.twin
+    lay = system.model.layout
+    n = int(round(seconds / plant.dt))
+    y0 = plant.hover_state()
+    y0[lay.alpha] = 0.3
+    cmd = y0[lay.state.rotor].copy()
+    h = plant.dt
+
+    def naive(y):
+        k1 = plant.derivative(y, cmd)
+        k2 = plant.derivative(y + 0.5 * h * k1, cmd)
+        k3 = plant.derivative(y + 0.5 * h * k2, cmd)
+        k4 = plant.derivative(y + h * k3, cmd)
+        return y + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    out_buf = np.zeros(lay.state.size)
+    y_in = np.zeros(lay.state.size)
+    zero3 = np.zeros(3)
+    buf, ev = twin.step.buffer()
+    buf.set_arg(0, memoryview(y_in))
+    buf.set_arg(1, memoryview(cmd))
+    buf.set_arg(2, memoryview(zero3))
+    buf.set_arg(3, memoryview(zero3))
+    buf.set_res(0, memoryview(out_buf))
+
+    def twin_buffered(y):
+        y_in[:] = y
+        ev()
+        return out_buf
+
+    cases = {
+        "naive_numpy_rk4_pin_aba": naive,
+        "pin_aba_rk4": lambda y: plant.step(y, cmd),
+        "twin_casadi_call": lambda y: np.asarray(twin.step(y, cmd, zero3, zero3)).ravel(),
+        "twin_casadi_buffer": twin_buffered,
+    }
+    res: dict[str, float] = {"simulated_s": seconds, "steps": n, "repeats": REPEATS}
+    for name, fn in cases.items():
+        # the naive baseline is slow: a tenth of the steps gives the same per-step median
+        steps = n // 10 if name.startswith("naive") or name == "twin_casadi_call" else n
+        dt = _median_step_time(fn, y0, steps)
+        res[f"{name}_us_per_step"] = dt * 1e6
+        res[f"{name}_steps_per_s"] = 1.0 / dt
+    base = res["naive_numpy_rk4_pin_aba_us_per_step"]
+    for name in cases:
+        res[f"{name}_speedup_vs_naive"] = base / res[f"{name}_us_per_step"]
+    res["pin_aba_over_twin_buffer_ratio"] = res["pin_aba_rk4_us_per_step"] / res["twin_casadi_buffer_us_per_step"]
+    res["machine"] = f"{platform.machine()} {platform.python_version()}"
+    return res
+
+
+def main(args) -> int:
+    if args.what == "plant":
+        res = bench_plant(args.seconds)
+        print(f"plant alone, {res['simulated_s']:g} s at 1 kHz ({res['steps']} steps), median of {REPEATS} runs:")
+        for name in ("naive_numpy_rk4_pin_aba", "pin_aba_rk4", "twin_casadi_call", "twin_casadi_buffer"):
+            print(f"  {name:<26} {res[name + '_us_per_step']:8.2f} us/step  {res[name + '_steps_per_s']:10.0f} steps/s  "
+                  f"x{res[name + '_speedup_vs_naive']:.1f} vs naive")
+        print(f"  pin.aba RK4 / twin buffer = {res['pin_aba_over_twin_buffer_ratio']:.2f}")
+    if args.json_path:
+        from toolkit.cli import write_json
+
+        path = Path(args.json_path)
+        old = json.loads(path.read_text()) if path.is_file() else {}
+        old.update({f"plant_{k}": v for k, v in res.items()})
+        write_json(path, old)
+    return 0

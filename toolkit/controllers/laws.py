@@ -1,0 +1,1 @@
+"""Closed-loop laws register here (filled by the controllers issue)."""

@@ -1,0 +1,133 @@
+"""The inner loop shared by every position controller: force command F -> four rotor thrusts.
+
+1. Desired attitude from F and the commanded yaw psi_d (paper eq. 54, the note's formulas):
+       theta_d = atan2(F_x cos psi_d + F_y sin psi_d, F_z)
+       phi_d   = atan2(F_x sin psi_d - F_y cos psi_d, sqrt((F_x cos psi_d + F_y sin psi_d)^2 + F_z^2))
+   after limiting the tilt of F to ``max_tilt`` (the horizontal part is scaled down, F_z kept
+   >= ``min_vertical_force``): the quad cannot deliver more.
+2. Thrust f = F^T R e3 (the part of F the current attitude delivers), clipped to [0, 4 f_max].
+3. Attitude law of eqs. (12)/(30): the paper's model Lambda'' = chi + u is the near-hover form of
+   Euler's equations, and its law cancels chi and adds feedback,
+       Lambda''_c = -k_p (Lambda - Lambda_d) - k_d Lambda_dot - k_r Lambda   (yaw error wrapped).
+   Here it is mapped exactly to body torques: omega = E(Lambda) Lambda_dot (ZYX kinematics),
+   omega_dot = E Lambda''_c + (dE/dt) Lambda_dot, tau = I omega_dot + omega x I omega (Euler).
+4. Mixer: rotor thrusts = Mix^-1 (f, tau), each clipped to [0, f_max] (saturation is reported).
+
+Built once as the named CasADi Function ``inner_loop``; plant constants come from params.toml.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from toolkit.errors import QuadloadError
+from toolkit.params import PlantParams
+from toolkit.plant import mixer_matrix
+from toolkit.state import OBS, Layout
+
+# inner-loop gains, one vector: (k_p, k_d, k_r) for (phi, theta, psi), max tilt [rad], min F_z [N]
+INNER_GAINS = Layout("inner_gains", [("k_p", 3), ("k_d", 3), ("k_r", 3), ("max_tilt", 1), ("min_vertical_force", 1)])
+# what the inner loop reports besides the rotor commands
+INNER_OUT = Layout("inner_signals", [("euler_d", 3), ("thrust", 1), ("saturated_rotors", 1), ("tilt_limited", 1)])
+
+
+@dataclass(frozen=True)
+class InnerLoopGains:
+    """Attitude-loop gains [1/s^2, 1/s, 1/s^2] per axis (phi, theta, psi) and limits."""
+
+    k_p: tuple[float, float, float]
+    k_d: tuple[float, float, float]
+    k_r: tuple[float, float, float]
+    max_tilt_deg: float
+    min_vertical_force: float  # [N]
+
+    def __post_init__(self):
+        for name in ("k_p", "k_d"):
+            for i, g in enumerate(getattr(self, name)):
+                if not (g > 0 and math.isfinite(g)):
+                    raise QuadloadError(f"inner_loop.{name}[{i}] = {g} is out of range: must be > 0")
+        for i, g in enumerate(self.k_r):
+            if not (g >= 0 and math.isfinite(g)):
+                raise QuadloadError(f"inner_loop.k_r[{i}] = {g} is out of range: must be >= 0")
+        if not (0 < self.max_tilt_deg < 85):
+            raise QuadloadError(f"inner_loop.max_tilt_deg = {self.max_tilt_deg} is out of range: must be in (0, 85)")
+        if not (self.min_vertical_force >= 0):
+            raise QuadloadError(f"inner_loop.min_vertical_force = {self.min_vertical_force} is out of range: must be >= 0")
+
+    def vector(self) -> np.ndarray:
+        return INNER_GAINS.pack(
+            k_p=self.k_p, k_d=self.k_d, k_r=self.k_r,
+            max_tilt=math.radians(self.max_tilt_deg), min_vertical_force=self.min_vertical_force,
+        )
+
+
+def rotation_zyx(phi, theta, psi):
+    """R = Rz(psi) Ry(theta) Rx(phi), body -> world (CasADi)."""
+    cf, sf, ct, st, cp, sp = ca.cos(phi), ca.sin(phi), ca.cos(theta), ca.sin(theta), ca.cos(psi), ca.sin(psi)
+    return ca.vertcat(
+        ca.horzcat(cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf),
+        ca.horzcat(sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf),
+        ca.horzcat(-st, ct * sf, ct * cf),
+    )
+
+
+def body_rates(euler, euler_dot):
+    """omega (body) = E(phi, theta) Lambda_dot for ZYX Euler angles."""
+    phi, theta = euler[0], euler[1]
+    fd, td, pd = euler_dot[0], euler_dot[1], euler_dot[2]
+    return ca.vertcat(
+        fd - ca.sin(theta) * pd,
+        ca.cos(phi) * td + ca.sin(phi) * ca.cos(theta) * pd,
+        -ca.sin(phi) * td + ca.cos(phi) * ca.cos(theta) * pd,
+    )
+
+
+def desired_attitude(F, psi_d):
+    """(phi_d, theta_d) from the force command F [N, world] and yaw psi_d [rad] (eq. 54)."""
+    a = F[0] * ca.cos(psi_d) + F[1] * ca.sin(psi_d)
+    b = F[0] * ca.sin(psi_d) - F[1] * ca.cos(psi_d)
+    return ca.atan2(b, ca.sqrt(a**2 + F[2] ** 2)), ca.atan2(a, F[2])
+
+
+def limit_tilt(F, max_tilt, min_vertical):
+    """F with F_z >= min_vertical and its tilt from vertical at most ``max_tilt`` [rad]."""
+    Fz = ca.fmax(F[2], min_vertical)
+    horizontal = ca.sqrt(F[0] ** 2 + F[1] ** 2 + 1e-300)
+    allowed = Fz * ca.tan(max_tilt)
+    scale = ca.fmin(1.0, allowed / horizontal)
+    limited = ca.vertcat(scale * F[0], scale * F[1], Fz)
+    tilt_limited = ca.logic_or(scale < 1.0, F[2] < min_vertical)
+    return limited, tilt_limited
+
+
+def build_inner_loop(params: PlantParams) -> ca.Function:
+    """``inner_loop(obs, F, psi_d, gains) -> (rotor_cmd [N], signals)`` (signals: :data:`INNER_OUT`)."""
+    obs, F, psi_d, g = ca.SX.sym("obs", OBS.size), ca.SX.sym("F", 3), ca.SX.sym("psi_d"), ca.SX.sym("gains", INNER_GAINS.size)
+    euler, euler_dot = obs[OBS.euler], obs[OBS.euler_dot]
+    F_lim, tilt_limited = limit_tilt(F, g[INNER_GAINS.max_tilt], g[INNER_GAINS.min_vertical_force])
+    phi_d, theta_d = desired_attitude(F_lim, psi_d)
+    euler_d = ca.vertcat(phi_d, theta_d, psi_d)
+    R = rotation_zyx(euler[0], euler[1], euler[2])
+    f_max = params.thrust_max
+    thrust = ca.fmin(ca.fmax(ca.dot(F_lim, R[:, 2]), 0.0), 4 * f_max)
+    err = euler - euler_d
+    err = ca.vertcat(err[0], err[1], ca.atan2(ca.sin(err[2]), ca.cos(err[2])))
+    euler_dd = -g[INNER_GAINS.k_p] * err - g[INNER_GAINS.k_d] * euler_dot - g[INNER_GAINS.k_r] * euler
+    omega = body_rates(euler, euler_dot)
+    omega_dot = ca.jacobian(omega, euler) @ euler_dot + ca.jacobian(omega, euler_dot) @ euler_dd
+    I = ca.DM(np.diag(params.inertia))
+    torque = I @ omega_dot + ca.cross(omega, I @ omega)
+    mix_inv = ca.DM(np.linalg.inv(mixer_matrix(params)))
+    raw = mix_inv @ ca.vertcat(thrust, torque)
+    rotor = ca.fmin(ca.fmax(raw, 0.0), f_max)
+    saturated = ca.sum1(ca.logic_or(raw < 0.0, raw > f_max))
+    signals = ca.SX.zeros(INNER_OUT.size)
+    signals[INNER_OUT.euler_d] = euler_d
+    signals[INNER_OUT.thrust] = thrust
+    signals[INNER_OUT.saturated_rotors] = saturated
+    signals[INNER_OUT.tilt_limited] = tilt_limited
+    return ca.Function("inner_loop", [obs, F, psi_d, g], [rotor, signals], ["obs", "F", "psi_d", "gains"], ["rotor_cmd", "signals"])

@@ -1,0 +1,417 @@
+"""The multi-rate closed loop and its result record.
+
+Per plant step (``dt`` = 1 / plant_hz): the position controller runs every ``position_every``
+steps (zero-order hold of its force command F), the inner loop every ``attitude_every`` steps
+(zero-order hold of the rotor commands), then the plant advances one RK4 step. Every signal is
+logged at the plant rate. A run stops early with an :class:`ExitStatus` saying why.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from toolkit.errors import QuadloadError
+from toolkit.inner_loop import INNER_OUT
+from toolkit.model import N_ROTORS, PlantLayout
+from toolkit.state import OBS
+
+
+class ExitStatus(enum.Enum):
+    """Why a run ended (after RotorPy's ExitStatus)."""
+
+    FINISHED = "finished"
+    DIVERGED = "diverged"
+    NON_FINITE = "non-finite state"
+    CONSTRAINT_VIOLATED = "constraint violated"
+    SOLVER_FAILED = "solver failed"
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A position-loop controller: observation -> force command F [N, world frame]."""
+
+    name: str
+    signal_names: tuple[str, ...]  # internal signals logged each control step (e.g. "L_hat")
+
+    def reset(self) -> None:
+        """Restore the initial internal state (integrators, estimates, warm starts)."""
+
+    def __call__(self, t: float, obs: np.ndarray) -> np.ndarray:
+        """Force command F [N] at time t [s] for observation ``obs`` (:data:`toolkit.state.OBS`)."""
+
+    def signals(self) -> np.ndarray:
+        """Current values of ``signal_names``."""
+
+
+class ControllerStop(Exception):
+    """Raised by a controller that cannot go on; the run stops with ``status`` and ``reason``."""
+
+    def __init__(self, status: ExitStatus, reason: str):
+        super().__init__(reason)
+        self.status, self.reason = status, reason
+
+
+@dataclass
+class ConstantForce:
+    """Open-loop force command (the 'uncontrolled' and 'hover' demo cases)."""
+
+    force: np.ndarray
+    name: str = "constant_force"
+    signal_names: tuple[str, ...] = ()
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, t: float, obs: np.ndarray) -> np.ndarray:
+        return self.force
+
+    def signals(self) -> np.ndarray:
+        return np.zeros(0)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """When a run stops early. Distances [m] from the set point, speeds [m/s], angles [deg]."""
+
+    max_position_error_m: float = 50.0
+    max_speed_m_s: float = 50.0
+    max_tilt_deg: float = 80.0  # quad pitch/roll: the ZYX Euler chain locks at 90 deg
+    max_swing_deg: float = 90.0  # Assumption 1: payload below the quad
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """A force pulse [N, world frame] on ``body`` ('quad' or 'payload') during [start_s, start_s + duration_s)."""
+
+    body: str
+    start_s: float
+    duration_s: float
+    force: tuple[float, float, float]
+
+
+# The arrays every saved trajectory has (SI units, angles in radians, world frame, z up).
+NPZ_ARRAYS = {
+    "t": "time [s]",
+    "quad_position": "R_b (N,3) [m]",
+    "quad_velocity": "R_b_dot (N,3) [m/s]",
+    "quad_euler": "(phi, theta, psi) (N,3) [rad], ZYX",
+    "payload_position": "R_h (N,3) [m]",
+    "payload_velocity": "R_h_dot (N,3) [m/s]",
+    "alpha": "swing angle in the x-z plane (N,) [rad]",
+    "beta": "swing angle out of the x-z plane (N,) [rad]",
+    "cable_length": "|R_h - R_b| (N,) [m]",
+    "cable_tension": "(N,) [N]",
+    "rotor_thrust": "actual rotor thrusts (N,4) [N]",
+    "rotor_command": "commanded rotor thrusts after saturation (N,4) [N]",
+    "force_command": "position controller output F (N,3) [N]",
+    "set_point": "R_d (3,) [m]",
+}
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A finished run: named signals sampled at the plant rate and an exit status.
+
+    ``state`` rows use the plant layout (``layout``); ``obs`` rows :data:`toolkit.state.OBS`;
+    ``signals`` holds controller and inner-loop signals by name (e.g. ``L_hat``, ``euler_d``).
+    Arrays are read-only.
+    """
+
+    t: np.ndarray
+    state: np.ndarray
+    obs: np.ndarray
+    force_command: np.ndarray
+    rotor_command: np.ndarray
+    cable_tension: np.ndarray
+    payload_position: np.ndarray
+    payload_velocity: np.ndarray
+    signals: Mapping[str, np.ndarray]
+    status: ExitStatus
+    reason: str
+    set_point: np.ndarray
+    layout: PlantLayout | None = None
+    meta: Mapping[str, object] = field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in ("t", "state", "obs", "force_command", "rotor_command", "cable_tension",
+                     "payload_position", "payload_velocity", "set_point"):
+            getattr(self, name).setflags(write=False)
+        for arr in self.signals.values():
+            arr.setflags(write=False)
+
+    # named signals, from world-frame geometry (the observation map)
+    @property
+    def quad_position(self) -> np.ndarray:
+        return self.obs[:, OBS.R_b]
+
+    @property
+    def quad_velocity(self) -> np.ndarray:
+        return self.obs[:, OBS.R_b_dot]
+
+    @property
+    def quad_euler(self) -> np.ndarray:
+        return self.obs[:, OBS.euler]
+
+    @property
+    def alpha(self) -> np.ndarray:
+        return self.obs[:, OBS.alpha]
+
+    @property
+    def beta(self) -> np.ndarray:
+        return self.obs[:, OBS.beta]
+
+    @property
+    def cable_length(self) -> np.ndarray:
+        return self.obs[:, OBS.L]
+
+    @property
+    def rotor_thrust(self) -> np.ndarray:
+        if self.layout is None:
+            raise AttributeError("rotor_thrust needs the plant layout")
+        return self.state[:, self.layout.state.rotor]
+
+    @property
+    def finished(self) -> bool:
+        return self.status is ExitStatus.FINISHED
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every array under its saved name (:data:`NPZ_ARRAYS` plus controller signals)."""
+        out = {
+            "t": self.t, "quad_position": self.quad_position, "quad_velocity": self.quad_velocity,
+            "quad_euler": self.quad_euler, "payload_position": self.payload_position,
+            "payload_velocity": self.payload_velocity, "alpha": self.alpha, "beta": self.beta,
+            "cable_length": self.cable_length, "cable_tension": self.cable_tension,
+            "rotor_thrust": self.rotor_thrust, "rotor_command": self.rotor_command,
+            "force_command": self.force_command, "set_point": self.set_point,
+        }
+        for name, arr in self.signals.items():
+            out[name] = arr
+        return out
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Write a file whole or not at all: write to a temporary file beside it, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_trajectory(traj: Trajectory, path: Path | str) -> Path:
+    """Save as ``.npz`` (arrays of :meth:`Trajectory.arrays`, plus status, reason and meta as JSON)."""
+    path = Path(path)
+    arrays = traj.arrays()
+    arrays["state"] = traj.state
+    arrays["obs"] = traj.obs
+    arrays["status"] = np.array(traj.status.value)
+    arrays["reason"] = np.array(traj.reason)
+    arrays["meta_json"] = np.array(json.dumps(traj.meta, default=_jsonable))
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+
+    atomic_write(path, write)
+    return path
+
+
+def _jsonable(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, enum.Enum):
+        return value.value
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+@dataclass(frozen=True)
+class Rates:
+    """Loop rates [Hz]; each must divide the next faster one."""
+
+    plant_hz: float = 1000.0
+    attitude_hz: float = 1000.0
+    position_hz: float = 200.0
+
+    def steps(self) -> tuple[float, int, int]:
+        """(plant dt [s], plant steps per attitude update, plant steps per position update)."""
+        def ratio(fast: float, slow: float, name: str) -> int:
+            k = fast / slow
+            if not (slow > 0 and abs(k - round(k)) < 1e-9 and round(k) >= 1):
+                raise QuadloadError(f"rates.{name} = {slow:g} Hz must divide rates.plant_hz = {self.plant_hz:g} Hz into whole steps")
+            return int(round(k))
+
+        if not (self.plant_hz > 0 and math.isfinite(self.plant_hz)):
+            raise QuadloadError(f"rates.plant_hz = {self.plant_hz} is out of range: must be > 0")
+        a = ratio(self.plant_hz, self.attitude_hz, "attitude_hz")
+        p = ratio(self.plant_hz, self.position_hz, "position_hz")
+        if p % a:
+            raise QuadloadError(f"rates.position_hz = {self.position_hz:g} must divide rates.attitude_hz = {self.attitude_hz:g}")
+        return 1.0 / self.plant_hz, a, p
+
+
+def simulate(
+    system,
+    controller: Controller,
+    y0: np.ndarray,
+    duration_s: float,
+    set_point: np.ndarray,
+    inner_gains: np.ndarray,
+    yaw_d: float = 0.0,
+    rates: Rates = Rates(),
+    limits: Limits = Limits(),
+    disturbances: tuple[Disturbance, ...] = (),
+    meta: Mapping[str, object] | None = None,
+) -> Trajectory:
+    """Run the closed loop from plant state ``y0`` for ``duration_s`` [s].
+
+    ``system`` is a :class:`toolkit.system.System` (the ``pin.aba`` plant, the twin's observation,
+    tension and payload Functions, the inner loop). CasADi Functions are called through
+    preallocated buffers (about 0.3 us a call); the plant is ``system.plant.step``.
+    """
+    plant, observe, inner_loop = system.plant, system.twin.observe, system.inner_loop
+    tension, payload = system.twin.tension, system.twin.payload
+    dt, att_every, pos_every = rates.steps()
+    if abs(plant.dt - dt) > 1e-15:
+        raise QuadloadError(f"plant step {plant.dt} s does not match rates.plant_hz = {rates.plant_hz}")
+    n_steps = int(round(duration_s / dt))
+    if not (duration_s > 0 and n_steps >= 1):
+        raise QuadloadError(f"duration_s = {duration_s} is out of range: must be >= one plant step ({dt} s)")
+    lay = plant.layout
+    n = n_steps + 1
+    Y = np.empty((n, lay.state.size))
+    O = np.empty((n, OBS.size))
+    Fc = np.zeros((n, 3))
+    Uc = np.zeros((n, N_ROTORS))
+    S_in = np.zeros((n, INNER_OUT.size))
+    S_ctl = np.zeros((n, len(controller.signal_names)))
+    ctl_time = np.zeros(n)
+
+    # buffers for the CasADi calls
+    y_buf, obs_buf = np.zeros(lay.state.size), np.zeros(OBS.size)
+    F_buf, psi_buf, u_buf, sig_buf = np.zeros(3), np.array([float(yaw_d)]), np.zeros(N_ROTORS), np.zeros(INNER_OUT.size)
+    gains_buf = np.asarray(inner_gains, dtype=float).copy()
+    obs_b, obs_ev = observe.buffer()
+    obs_b.set_arg(0, memoryview(y_buf))
+    obs_b.set_res(0, memoryview(obs_buf))
+    in_b, in_ev = inner_loop.buffer()
+    for i, arr in enumerate((obs_buf, F_buf, psi_buf, gains_buf)):
+        in_b.set_arg(i, memoryview(arr))
+    in_b.set_res(0, memoryview(u_buf))
+    in_b.set_res(1, memoryview(sig_buf))
+
+    pulses = [(int(round(d.start_s / dt)), int(round((d.start_s + d.duration_s) / dt)), d.body, np.asarray(d.force, float))
+              for d in disturbances]
+    max_tilt, max_swing = math.radians(limits.max_tilt_deg), math.radians(limits.max_swing_deg)
+    min_len = plant.params.cable_min_length
+    status, reason = ExitStatus.FINISHED, f"ran the full {duration_s:g} s"
+    sp = np.asarray(set_point, dtype=float)
+
+    def hold(i: int) -> None:
+        # the last logged sample keeps the commands in force (zero-order hold)
+        Fc[i], Uc[i], S_in[i] = F_buf, u_buf, sig_buf
+        S_ctl[i] = S_ctl[i - 1] if i else 0.0
+
+    controller.reset()
+    Y[0] = y0
+    last = n - 1
+    for i in range(n):
+        y_buf[:] = Y[i]
+        obs_ev()
+        O[i] = obs_buf
+        t = i * dt
+        problem = _check(obs_buf, sp, limits, max_tilt, max_swing, min_len)
+        if problem is not None:
+            status, reason, last = problem[0], f"t = {t:.3f} s: {problem[1]}", i
+            hold(i)
+            break
+        if i == n - 1:
+            hold(i)
+            break
+        if i % pos_every == 0:
+            t0 = time.perf_counter()
+            try:
+                F = controller(t, obs_buf)
+            except ControllerStop as stop:
+                status, reason, last = stop.status, f"t = {t:.3f} s: {stop.reason}", i
+                hold(i)
+                break
+            ctl_time[i] = time.perf_counter() - t0
+            F_buf[:] = F
+            if not math.isfinite(F_buf.sum()):
+                status, reason, last = ExitStatus.NON_FINITE, f"t = {t:.3f} s: controller {controller.name} returned a non-finite force command {F_buf.tolist()}", i
+                hold(i)
+                break
+            S_ctl[i] = controller.signals()
+        elif i:
+            S_ctl[i] = S_ctl[i - 1]
+        if i % att_every == 0:
+            in_ev()
+        Fc[i], Uc[i], S_in[i] = F_buf, u_buf, sig_buf
+        d_quad = d_payload = None
+        for k0, k1, body, force in pulses:
+            if k0 <= i < k1:
+                if body == "quad":
+                    d_quad = force if d_quad is None else d_quad + force
+                else:
+                    d_payload = force if d_payload is None else d_payload + force
+        plant.step(Y[i], u_buf, d_quad, d_payload, out=Y[i + 1])
+        if not math.isfinite(Y[i + 1].sum()):
+            status, reason, last = ExitStatus.NON_FINITE, f"t = {t + dt:.3f} s: the plant state is not finite", i
+            break
+
+    k = last + 1
+    Y, O = Y[:k].copy(), O[:k].copy()
+    T = np.array(tension.map(k)(Y.T)).ravel()
+    ph, vh = payload.map(k)(Y.T)
+    ph, vh = np.array(ph).T, np.array(vh).T
+    signals = {name: S_ctl[:k, j].copy() for j, name in enumerate(controller.signal_names)}
+    signals["euler_d"] = S_in[:k, INNER_OUT.euler_d].copy()
+    signals["thrust"] = S_in[:k, INNER_OUT.thrust].copy()
+    signals["saturated_rotors"] = S_in[:k, INNER_OUT.saturated_rotors].copy()
+    signals["tilt_limited"] = S_in[:k, INNER_OUT.tilt_limited].copy()
+    signals["controller_time_s"] = ctl_time[:k].copy()
+    return Trajectory(
+        t=np.arange(k) * dt, state=Y, obs=O, force_command=Fc[:k].copy(), rotor_command=Uc[:k].copy(),
+        cable_tension=T, payload_position=ph, payload_velocity=vh, signals=signals, status=status,
+        reason=reason, set_point=sp.copy(), layout=lay, meta=dict(meta or {}),
+    )
+
+
+def _check(obs: np.ndarray, set_point: np.ndarray, limits: Limits, max_tilt: float, max_swing: float,
+           min_len: float) -> tuple[ExitStatus, str] | None:
+    """The first stopping condition the observation meets, or None."""
+    if not math.isfinite(obs.sum()):
+        return ExitStatus.NON_FINITE, "the observation is not finite"
+    err = obs[OBS.R_b] - set_point
+    if err @ err > limits.max_position_error_m**2:
+        return ExitStatus.DIVERGED, f"quad {math.sqrt(err @ err):.1f} m from the set point (limit {limits.max_position_error_m:g} m)"
+    vel = obs[OBS.R_b_dot]
+    if vel @ vel > limits.max_speed_m_s**2:
+        return ExitStatus.DIVERGED, f"quad speed {math.sqrt(vel @ vel):.1f} m/s (limit {limits.max_speed_m_s:g} m/s)"
+    phi, theta = obs[OBS.euler][0], obs[OBS.euler][1]
+    if abs(phi) > max_tilt or abs(theta) > max_tilt:
+        return ExitStatus.DIVERGED, f"quad tilt (phi, theta) = ({math.degrees(phi):.1f}, {math.degrees(theta):.1f}) deg beyond {limits.max_tilt_deg:g} deg"
+    a, b = obs[OBS.alpha], obs[OBS.beta]
+    if abs(a) >= max_swing or abs(b) >= max_swing:
+        return ExitStatus.CONSTRAINT_VIOLATED, f"swing (alpha, beta) = ({math.degrees(a):.1f}, {math.degrees(b):.1f}) deg reached {limits.max_swing_deg:g} deg (Assumption 1)"
+    if obs[OBS.L] < min_len:
+        return ExitStatus.CONSTRAINT_VIOLATED, f"cable length {obs[OBS.L]:.3f} m below cable.min_length = {min_len:g} m"
+    return None
