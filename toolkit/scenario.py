@@ -312,9 +312,10 @@ def scenario_from_mapping(raw: dict, path: Path) -> Scenario:
     )
 
     il = _table(raw, "inner_loop")
-    _only(il, "inner_loop", ("k_p", "k_d", "k_r", "max_tilt_deg", "min_vertical_force"))
+    _only(il, "inner_loop", ("k_p", "k_d", "k_r", "max_rate", "max_tilt_deg", "min_vertical_force"))
     inner = InnerLoopGains(
         k_p=_vec(il, "inner_loop", "k_p", 3), k_d=_vec(il, "inner_loop", "k_d", 3), k_r=_vec(il, "inner_loop", "k_r", 3),
+        max_rate=_num(il, "inner_loop", "max_rate"),
         max_tilt_deg=_num(il, "inner_loop", "max_tilt_deg"), min_vertical_force=_num(il, "inner_loop", "min_vertical_force"),
     )
 
