@@ -83,14 +83,44 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    """The main job: a plant sanity check, then the reproduction of the paper's Cases 1-3."""
+    from toolkit.report import reproduce
+
     out = Path(args.out)
-    print("quadload demo: the plant with the rotors off and at open-loop hover thrust (scenario 'swing')")
+    print("quadload demo (1/2): the plant alone, rotors off and at open-loop hover thrust (scenario 'swing')")
     for controller in ("uncontrolled", "hover"):
-        m = simulate_to(out / controller, "swing", controller, [])
-        print(_summary_line(controller, m))
-        print(f"  final quad position {[round(v, 3) for v in m['final_position']]} m, "
-              f"cable tension {m['cable_tension_N']['min']:.2f}..{m['cable_tension_N']['max']:.2f} N")
-    print(f"wrote {out}/<case>/trajectory.npz and metrics.json")
+        m = simulate_to(out / "plant" / controller, "swing", controller, [])
+        print("  " + _summary_line(controller, m))
+    print("quadload demo (2/2): the paper's Cases 1-3, every controller, multibody plant")
+    tables = reproduce(out / "reproduce", args.controllers.split(",") if args.controllers else _closed_loop_names(), [],
+                       log=lambda s: print(s))
+    held = sum(c["holds"] for c in tables["claims"])
+    print(f"the paper's claims: {held} of {len(tables['claims'])} hold in this run")
+    print(f"report: {out / 'reproduce' / 'index.html'} (tables.md beside it)")
+    return 0
+
+
+def _closed_loop_names() -> list[str]:
+    from toolkit.controllers import OPEN_LOOP, controller_names
+
+    return [n for n in controller_names() if n not in OPEN_LOOP]
+
+
+def cmd_reproduce(args) -> int:
+    from toolkit.controllers import controller_names
+    from toolkit.report import reproduce
+
+    names = args.controllers.split(",") if args.controllers else _closed_loop_names()
+    valid = controller_names()
+    for n in names:
+        if n not in valid:
+            raise QuadloadError(f"unknown controller '{n}'; valid: {', '.join(valid)}")
+    out = Path(args.out)
+    print(f"quadload reproduce: cases 1-3 x {', '.join(names)} on the multibody plant -> {out}")
+    tables = reproduce(out, names, args.overrides)
+    held = sum(c["holds"] for c in tables["claims"])
+    print(f"the paper's claims: {held} of {len(tables['claims'])} hold in this run (see {out / 'tables.md'})")
+    print(f"wrote {out / 'index.html'}, tables.md, tables.json, figures/ ({tables['wall_time_s']:.1f} s)")
     return 0
 
 
@@ -111,8 +141,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--html", action="store_true", help="also write a self-contained animation.html")
     p.set_defaults(func=cmd_simulate)
 
+    p = sub.add_parser("reproduce", help="the paper's Cases 1-3 with every controller: tables, figures, index.html")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--controllers", default=None, help="comma-separated subset (default: all closed-loop controllers)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a value in every case, e.g. --set controller.k_f=0.05,0.05,0.1")
+    p.set_defaults(func=cmd_reproduce)
+
     p = sub.add_parser("demo", help="the main job (what 'make demo' runs)")
     p.add_argument("--out", default="out/demo")
+    p.add_argument("--controllers", default=None, help="comma-separated subset (default: all)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("controllers", help="list the controllers")

@@ -30,6 +30,7 @@ DEFINITIONS = {
     "peak": "extreme R_b,i in the direction of the step (zero step: max |R_b,i - R_d,i|)",
     "percent_overshoot": "100 max(0, (peak - R_d,i) sign(step)) / |step|",
     "swing_settling_time_s": f"first time after which |alpha|, |beta| stay within {SWING_BAND_DEG} deg",
+    "swing_overshoot_deg": "largest |alpha|, |beta| after the angle first crosses zero",
     "ise_m2s": "integral of (R_b,i - R_d,i)^2 dt",
     "control_effort_N2s": "integral of |F - (M+m) g e3|^2 dt",
     "min_barrier_margin": "min over t, i of k_c,i - |R_b,i| [m]",
@@ -87,6 +88,16 @@ def peak_swing_deg(traj: Trajectory) -> dict[str, float]:
     return {"alpha": float(np.degrees(np.abs(traj.alpha).max())), "beta": float(np.degrees(np.abs(traj.beta).max()))}
 
 
+def swing_overshoot_deg(traj: Trajectory) -> dict[str, float]:
+    """Largest |angle| after the angle first crosses zero [deg] (0 if it never does): the
+    overshoot of a swing released from an offset, which excludes the initial offset itself."""
+    out = {}
+    for name, x in (("alpha", traj.alpha), ("beta", traj.beta)):
+        crossings = np.nonzero(np.sign(x[1:]) * np.sign(x[:-1]) <= 0)[0] if x.size > 1 else np.zeros(0, int)
+        out[name] = float(np.degrees(np.abs(x[crossings[0] + 1:]).max())) if crossings.size and crossings[0] + 1 < x.size else 0.0
+    return out
+
+
 def swing_settling_times(traj: Trajectory, band_deg: float = SWING_BAND_DEG) -> dict[str, float | None]:
     band = math.radians(band_deg)
     out = {"alpha": settle_time(traj.t, traj.alpha, band), "beta": settle_time(traj.t, traj.beta, band)}
@@ -125,6 +136,7 @@ def compute(traj: Trajectory, k_c, hover_force: float) -> dict[str, object]:
         "peak": peaks(traj),
         "percent_overshoot": percent_overshoot(traj),
         "peak_swing_deg": peak_swing_deg(traj),
+        "swing_overshoot_deg": swing_overshoot_deg(traj),
         "swing_settling_time_s": swing_settling_times(traj),
         "swing_band_deg": SWING_BAND_DEG,
         "ise_m2s": ise(traj),
@@ -148,3 +160,23 @@ def compute(traj: Trajectory, k_c, hover_force: float) -> dict[str, object]:
         out["L_hat_final_m"] = float(traj.signals["L_hat"][-1])
         out["cable_length_final_m"] = float(traj.cable_length[-1])
     return out
+
+
+def after_disturbance(traj: Trajectory, t0: float) -> dict[str, object]:
+    """Robustness after a disturbance at ``t0`` [s] (Case 3): peak |R_b,i - R_d,i| and peak swing
+    after t0, and the recovery time: from t0 until position (band of :func:`position_band`) and
+    swing (1 deg) have settled for good."""
+    k = int(np.searchsorted(traj.t, t0))
+    if k >= traj.t.size:
+        return {"t0_s": t0, "peak_deviation": None, "peak_swing_deg": None, "recovery_time_s": None}
+    band = position_band(traj)
+    t = traj.t[k:]
+    e = traj.quad_position[k:] - traj.set_point
+    settles = [settle_time(t, e[:, i], band[i]) for i in range(3)]
+    settles += [settle_time(t, traj.alpha[k:], math.radians(SWING_BAND_DEG)), settle_time(t, traj.beta[k:], math.radians(SWING_BAND_DEG))]
+    return {
+        "t0_s": t0,
+        "peak_deviation": {axis: float(np.abs(e[:, i]).max()) for i, axis in enumerate("xyz")},
+        "peak_swing_deg": {"alpha": float(np.degrees(np.abs(traj.alpha[k:]).max())), "beta": float(np.degrees(np.abs(traj.beta[k:]).max()))},
+        "recovery_time_s": None if None in settles else float(max(settles) - t0),
+    }

@@ -286,8 +286,7 @@ def simulate(
     tension and payload Functions, the inner loop). CasADi Functions are called through
     preallocated buffers (about 0.3 us a call); the plant is ``system.plant.step``.
     """
-    plant, observe, inner_loop = system.plant, system.twin.observe, system.inner_loop
-    tension, payload = system.twin.tension, system.twin.payload
+    plant = system.plant
     dt, att_every, pos_every = rates.steps()
     if abs(plant.dt - dt) > 1e-15:
         raise QuadloadError(f"plant step {plant.dt} s does not match rates.plant_hz = {rates.plant_hz}")
@@ -296,54 +295,66 @@ def simulate(
         raise QuadloadError(f"duration_s = {duration_s} is out of range: must be >= one plant step ({dt} s)")
     lay = plant.layout
     n = n_steps + 1
+    n_in = N_ROTORS + INNER_OUT.size
     Y = np.empty((n, lay.state.size))
     O = np.empty((n, OBS.size))
-    Fc = np.zeros((n, 3))
-    Uc = np.zeros((n, N_ROTORS))
-    S_in = np.zeros((n, INNER_OUT.size))
-    S_ctl = np.zeros((n, len(controller.signal_names)))
+    P = np.empty((n, 7))  # tension, payload position, payload velocity
+    Fc = np.full((n, 3), np.nan)  # written at control steps, held in between (filled after the loop)
+    S_ctl = np.full((n, len(controller.signal_names)), np.nan)
+    In = np.empty((n, n_in))  # rotor commands and inner-loop signals
     ctl_time = np.zeros(n)
 
-    # buffers for the CasADi calls
-    y_buf, obs_buf = np.zeros(lay.state.size), np.zeros(OBS.size)
-    F_buf, psi_buf, u_buf, sig_buf = np.zeros(3), np.array([float(yaw_d)]), np.zeros(N_ROTORS), np.zeros(INNER_OUT.size)
+    # preallocated buffers bound to the CasADi Functions
+    y_buf, obs_buf, extra = np.zeros(lay.state.size), np.zeros(OBS.size), np.zeros(7)
+    F_buf, psi_buf, inner_buf = np.zeros(3), np.array([float(yaw_d)]), np.zeros(n_in)
+    u_buf = inner_buf[:N_ROTORS]
     gains_buf = np.asarray(inner_gains, dtype=float).copy()
-    obs_b, obs_ev = observe.buffer()
-    obs_b.set_arg(0, memoryview(y_buf))
-    obs_b.set_res(0, memoryview(obs_buf))
-    in_b, in_ev = inner_loop.buffer()
-    for i, arr in enumerate((obs_buf, F_buf, psi_buf, gains_buf)):
-        in_b.set_arg(i, memoryview(arr))
-    in_b.set_res(0, memoryview(u_buf))
-    in_b.set_res(1, memoryview(sig_buf))
+    keep = []
 
-    pulses = [(int(round(d.start_s / dt)), int(round((d.start_s + d.duration_s) / dt)), d.body, np.asarray(d.force, float))
-              for d in disturbances]
-    max_tilt, max_swing = math.radians(limits.max_tilt_deg), math.radians(limits.max_swing_deg)
-    min_len = plant.params.cable_min_length
+    def bind(fn, args, results):
+        buf, ev = fn.buffer()
+        for k, arr in enumerate(args):
+            buf.set_arg(k, memoryview(arr))
+        for k, arr in enumerate(results):
+            buf.set_res(k, memoryview(arr))
+        keep.append(buf)
+        return ev
+
+    observe = bind(system.twin.observe, [y_buf], [obs_buf])
+    inner = bind(system.inner_loop, [obs_buf, F_buf, psi_buf, gains_buf], [u_buf, inner_buf[N_ROTORS:]])
+    tension = bind(system.twin.tension, [y_buf], [extra[0:1]])
+    payload = bind(system.twin.payload, [y_buf], [extra[1:4], extra[4:7]])
+
+    # per-step disturbance forces (None when there is none)
+    d_quad = [None] * n
+    d_payload = [None] * n
+    for d in disturbances:
+        target = d_quad if d.body == "quad" else d_payload
+        force = np.asarray(d.force, dtype=float)
+        for k in range(max(0, int(round(d.start_s / dt))), min(n, int(round((d.start_s + d.duration_s) / dt)))):
+            target[k] = force if target[k] is None else target[k] + force
+    check = _Checker(np.asarray(set_point, dtype=float), limits, plant.params.cable_min_length)
     status, reason = ExitStatus.FINISHED, f"ran the full {duration_s:g} s"
-    sp = np.asarray(set_point, dtype=float)
-
-    def hold(i: int) -> None:
-        # the last logged sample keeps the commands in force (zero-order hold)
-        Fc[i], Uc[i], S_in[i] = F_buf, u_buf, sig_buf
-        S_ctl[i] = S_ctl[i - 1] if i else 0.0
+    step = plant.step
 
     controller.reset()
     Y[0] = y0
     last = n - 1
     for i in range(n):
         y_buf[:] = Y[i]
-        obs_ev()
+        observe()
+        tension()
+        payload()
         O[i] = obs_buf
+        P[i] = extra
         t = i * dt
-        problem = _check(obs_buf, sp, limits, max_tilt, max_swing, min_len)
+        problem = check(obs_buf)
         if problem is not None:
             status, reason, last = problem[0], f"t = {t:.3f} s: {problem[1]}", i
-            hold(i)
+            In[i] = inner_buf
             break
         if i == n - 1:
-            hold(i)
+            In[i] = inner_buf
             break
         if i % pos_every == 0:
             t0 = time.perf_counter()
@@ -351,67 +362,85 @@ def simulate(
                 F = controller(t, obs_buf)
             except ControllerStop as stop:
                 status, reason, last = stop.status, f"t = {t:.3f} s: {stop.reason}", i
-                hold(i)
+                In[i] = inner_buf
                 break
             ctl_time[i] = time.perf_counter() - t0
             F_buf[:] = F
+            Fc[i] = F_buf
+            S_ctl[i] = controller.signals()
             if not math.isfinite(F_buf.sum()):
                 status, reason, last = ExitStatus.NON_FINITE, f"t = {t:.3f} s: controller {controller.name} returned a non-finite force command {F_buf.tolist()}", i
-                hold(i)
+                In[i] = inner_buf
                 break
-            S_ctl[i] = controller.signals()
-        elif i:
-            S_ctl[i] = S_ctl[i - 1]
         if i % att_every == 0:
-            in_ev()
-        Fc[i], Uc[i], S_in[i] = F_buf, u_buf, sig_buf
-        d_quad = d_payload = None
-        for k0, k1, body, force in pulses:
-            if k0 <= i < k1:
-                if body == "quad":
-                    d_quad = force if d_quad is None else d_quad + force
-                else:
-                    d_payload = force if d_payload is None else d_payload + force
-        plant.step(Y[i], u_buf, d_quad, d_payload, out=Y[i + 1])
+            inner()
+        In[i] = inner_buf
+        step(Y[i], u_buf, d_quad[i], d_payload[i], out=Y[i + 1])
         if not math.isfinite(Y[i + 1].sum()):
             status, reason, last = ExitStatus.NON_FINITE, f"t = {t + dt:.3f} s: the plant state is not finite", i
             break
 
     k = last + 1
-    Y, O = Y[:k].copy(), O[:k].copy()
-    T = np.array(tension.map(k)(Y.T)).ravel()
-    ph, vh = payload.map(k)(Y.T)
-    ph, vh = np.array(ph).T, np.array(vh).T
-    signals = {name: S_ctl[:k, j].copy() for j, name in enumerate(controller.signal_names)}
-    signals["euler_d"] = S_in[:k, INNER_OUT.euler_d].copy()
-    signals["thrust"] = S_in[:k, INNER_OUT.thrust].copy()
-    signals["saturated_rotors"] = S_in[:k, INNER_OUT.saturated_rotors].copy()
-    signals["tilt_limited"] = S_in[:k, INNER_OUT.tilt_limited].copy()
+    Fc, S_ctl = _hold(Fc[:k]), _hold(S_ctl[:k])
+    S_in = In[:k, N_ROTORS:]
+    signals = {name: S_ctl[:, j].copy() for j, name in enumerate(controller.signal_names)}
+    for name in ("euler_d", "thrust", "saturated_rotors", "tilt_limited"):
+        signals[name] = S_in[:, INNER_OUT[name]].copy()
     signals["controller_time_s"] = ctl_time[:k].copy()
     return Trajectory(
-        t=np.arange(k) * dt, state=Y, obs=O, force_command=Fc[:k].copy(), rotor_command=Uc[:k].copy(),
-        cable_tension=T, payload_position=ph, payload_velocity=vh, signals=signals, status=status,
-        reason=reason, set_point=sp.copy(), layout=lay, meta=dict(meta or {}),
+        t=np.arange(k) * dt, state=Y[:k].copy(), obs=O[:k].copy(), force_command=Fc, rotor_command=In[:k, :N_ROTORS].copy(),
+        cable_tension=P[:k, 0].copy(), payload_position=P[:k, 1:4].copy(), payload_velocity=P[:k, 4:7].copy(),
+        signals=signals, status=status, reason=reason, set_point=np.asarray(set_point, dtype=float).copy(),
+        layout=lay, meta=dict(meta or {}),
     )
 
 
-def _check(obs: np.ndarray, set_point: np.ndarray, limits: Limits, max_tilt: float, max_swing: float,
-           min_len: float) -> tuple[ExitStatus, str] | None:
-    """The first stopping condition the observation meets, or None."""
-    if not math.isfinite(obs.sum()):
-        return ExitStatus.NON_FINITE, "the observation is not finite"
-    err = obs[OBS.R_b] - set_point
-    if err @ err > limits.max_position_error_m**2:
-        return ExitStatus.DIVERGED, f"quad {math.sqrt(err @ err):.1f} m from the set point (limit {limits.max_position_error_m:g} m)"
-    vel = obs[OBS.R_b_dot]
-    if vel @ vel > limits.max_speed_m_s**2:
-        return ExitStatus.DIVERGED, f"quad speed {math.sqrt(vel @ vel):.1f} m/s (limit {limits.max_speed_m_s:g} m/s)"
-    phi, theta = obs[OBS.euler][0], obs[OBS.euler][1]
-    if abs(phi) > max_tilt or abs(theta) > max_tilt:
-        return ExitStatus.DIVERGED, f"quad tilt (phi, theta) = ({math.degrees(phi):.1f}, {math.degrees(theta):.1f}) deg beyond {limits.max_tilt_deg:g} deg"
-    a, b = obs[OBS.alpha], obs[OBS.beta]
-    if abs(a) >= max_swing or abs(b) >= max_swing:
-        return ExitStatus.CONSTRAINT_VIOLATED, f"swing (alpha, beta) = ({math.degrees(a):.1f}, {math.degrees(b):.1f}) deg reached {limits.max_swing_deg:g} deg (Assumption 1)"
-    if obs[OBS.L] < min_len:
-        return ExitStatus.CONSTRAINT_VIOLATED, f"cable length {obs[OBS.L]:.3f} m below cable.min_length = {min_len:g} m"
-    return None
+def _hold(a: np.ndarray) -> np.ndarray:
+    """Zero-order hold: each NaN row takes the last written row before it (zeros before the first)."""
+    if a.size == 0:
+        return a.copy()
+    written = ~np.isnan(a[:, 0]) if a.shape[1] else np.zeros(a.shape[0], bool)
+    idx = np.where(written, np.arange(a.shape[0]), -1)
+    np.maximum.accumulate(idx, out=idx)
+    out = np.zeros_like(a)
+    ok = idx >= 0
+    out[ok] = a[idx[ok]]
+    return out
+
+
+class _Checker:
+    """The stopping conditions, evaluated on an observation with plain floats (it runs every step)."""
+
+    def __init__(self, set_point: np.ndarray, limits: Limits, min_len: float):
+        self.sp = set_point.tolist()
+        self.limits = limits
+        self.max_err2 = limits.max_position_error_m**2
+        self.max_v2 = limits.max_speed_m_s**2
+        self.max_tilt = math.radians(limits.max_tilt_deg)
+        self.max_swing = math.radians(limits.max_swing_deg)
+        self.min_len = min_len
+        self.i_pos = list(range(OBS.R_b.start, OBS.R_b.stop))
+        self.i_vel = list(range(OBS.R_b_dot.start, OBS.R_b_dot.stop))
+        self.i_phi, self.i_theta = OBS.euler.start, OBS.euler.start + 1
+        self.i_a, self.i_b, self.i_L = OBS.alpha, OBS.beta, OBS.L
+
+    def __call__(self, obs: np.ndarray) -> tuple[ExitStatus, str] | None:
+        o = obs.tolist()
+        if not math.isfinite(math.fsum(o)):
+            return ExitStatus.NON_FINITE, "the observation is not finite"
+        lim = self.limits
+        ex, ey, ez = (o[j] - s for j, s in zip(self.i_pos, self.sp))
+        if ex * ex + ey * ey + ez * ez > self.max_err2:
+            return ExitStatus.DIVERGED, f"quad {math.sqrt(ex * ex + ey * ey + ez * ez):.1f} m from the set point (limit {lim.max_position_error_m:g} m)"
+        vx, vy, vz = (o[j] for j in self.i_vel)
+        if vx * vx + vy * vy + vz * vz > self.max_v2:
+            return ExitStatus.DIVERGED, f"quad speed {math.sqrt(vx * vx + vy * vy + vz * vz):.1f} m/s (limit {lim.max_speed_m_s:g} m/s)"
+        phi, theta = o[self.i_phi], o[self.i_theta]
+        if abs(phi) > self.max_tilt or abs(theta) > self.max_tilt:
+            return ExitStatus.DIVERGED, f"quad tilt (phi, theta) = ({math.degrees(phi):.1f}, {math.degrees(theta):.1f}) deg beyond {lim.max_tilt_deg:g} deg"
+        a, b = o[self.i_a], o[self.i_b]
+        if abs(a) >= self.max_swing or abs(b) >= self.max_swing:
+            return ExitStatus.CONSTRAINT_VIOLATED, f"swing (alpha, beta) = ({math.degrees(a):.1f}, {math.degrees(b):.1f}) deg reached {lim.max_swing_deg:g} deg (Assumption 1)"
+        if o[self.i_L] < self.min_len:
+            return ExitStatus.CONSTRAINT_VIOLATED, f"cable length {o[self.i_L]:.3f} m below cable.min_length = {self.min_len:g} m"
+        return None

@@ -1,0 +1,33 @@
+"""The examples run as a user would run them."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_quickstart_runs():
+    result = subprocess.run([sys.executable, str(ROOT / "examples" / "quickstart.py")], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "status: finished" in result.stdout
+    assert "min barrier margin" in result.stdout
+
+
+def test_derive_kf_matches_the_scenario_values():
+    """The k_f in base.toml is what examples/derive_kf.py computes (rounded to 3 decimals)."""
+    import importlib.util
+    import tomllib
+
+    import numpy as np
+
+    from toolkit.run import system_for
+    from toolkit.scenario import load_scenario
+
+    spec = importlib.util.spec_from_file_location("derive_kf", ROOT / "examples" / "derive_kf.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    sc = load_scenario("case1")
+    kf = module.critical_kf(sc, system_for(sc))
+    base = tomllib.loads((ROOT / "examples" / "scenarios" / "base.toml").read_text())
+    np.testing.assert_allclose(base["controller"]["k_f"], np.round(kf, 3), atol=1e-12)
