@@ -39,7 +39,7 @@ from toolkit.state import OBS, Layout
 # inner-loop gains, one vector: (k_p, k_d, k_r) for (phi, theta, psi), max tilt [rad], min F_z [N]
 INNER_GAINS = Layout("inner_gains", [("k_p", 3), ("k_d", 3), ("k_r", 3), ("max_rate", 1), ("max_tilt", 1), ("min_vertical_force", 1)])
 # what the inner loop reports besides the rotor commands
-INNER_OUT = Layout("inner_signals", [("euler_d", 3), ("thrust", 1), ("saturated_rotors", 1), ("tilt_limited", 1)])
+INNER_OUT = Layout("inner_signals", [("euler_d", 3), ("thrust", 1), ("saturated_rotors", 1), ("tilt_limited", 1), ("rotor_demand", 4)])
 
 
 @dataclass(frozen=True)
@@ -116,7 +116,7 @@ def limit_tilt(F, max_tilt, min_vertical):
 
 def allocate(params: PlantParams, thrust, torque):
     """Torque-priority allocation: (rotor thrusts in [0, f_max], number of rotors the plain
-    inverse would have put outside [0, f_max])."""
+    inverse would have put outside [0, f_max], the plain inverse's demands Mix^-1 (f, tau))."""
     f_max = params.thrust_max
     mix_inv = ca.DM(np.linalg.inv(mixer_matrix(params)))
     raw = mix_inv @ ca.vertcat(thrust, torque)
@@ -127,7 +127,7 @@ def allocate(params: PlantParams, thrust, torque):
     collective = ca.fmin(ca.fmax(thrust / 4, -lo), f_max - hi)
     rotor = ca.fmin(ca.fmax(collective + delta, 0.0), f_max)
     saturated = ca.sum1(ca.logic_or(raw < 0.0, raw > f_max))
-    return rotor, saturated
+    return rotor, saturated, raw
 
 
 def build_inner_loop(params: PlantParams) -> ca.Function:
@@ -149,10 +149,11 @@ def build_inner_loop(params: PlantParams) -> ca.Function:
     omega_dot = ca.jacobian(omega, euler) @ euler_dot + ca.jacobian(omega, euler_dot) @ euler_dd
     I = ca.DM(np.diag(params.inertia))
     torque = I @ omega_dot + ca.cross(omega, I @ omega)
-    rotor, saturated = allocate(params, thrust, torque)
+    rotor, saturated, demand = allocate(params, thrust, torque)
     signals = ca.SX.zeros(INNER_OUT.size)
     signals[INNER_OUT.euler_d] = euler_d
     signals[INNER_OUT.thrust] = thrust
     signals[INNER_OUT.saturated_rotors] = saturated
     signals[INNER_OUT.tilt_limited] = tilt_limited
+    signals[INNER_OUT.rotor_demand] = demand
     return ca.Function("inner_loop", [obs, F, psi_d, g], [rotor, signals], ["obs", "F", "psi_d", "gains"], ["rotor_cmd", "signals"])

@@ -384,7 +384,7 @@ def simulate(
     Fc, S_ctl = _hold(Fc[:k]), _hold(S_ctl[:k])
     S_in = In[:k, N_ROTORS:]
     signals = {name: S_ctl[:, j].copy() for j, name in enumerate(controller.signal_names)}
-    for name in ("euler_d", "thrust", "saturated_rotors", "tilt_limited"):
+    for name in INNER_OUT.fields:
         signals[name] = S_in[:, INNER_OUT[name]].copy()
     signals["controller_time_s"] = ctl_time[:k].copy()
     return Trajectory(
