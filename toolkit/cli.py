@@ -124,6 +124,50 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def _int_arg(name: str, text: str) -> int:
+    try:
+        return int(text)
+    except (TypeError, ValueError):
+        raise QuadloadError(f"--{name} = {text!r} must be an integer") from None
+
+
+def cmd_verify(args) -> int:
+    from verification.campaign import CampaignSpec
+    from verification.verify import replay, run_verification
+
+    samples = _int_arg("samples", args.samples)
+    seed = _int_arg("seed", args.seed)
+    if samples <= 0:
+        raise QuadloadError(f"--samples = {samples} is out of range: must be > 0")
+    spec = CampaignSpec(case=args.case, controller=args.controller, plant=args.plant, seed=seed, samples=samples,
+                        overrides=tuple(args.overrides), timeout_s=args.timeout)
+    spec.validate()
+    if args.replay or args.replay_index is not None:
+        res = replay(spec, index=None if args.replay else _int_arg("replay-index", args.replay_index), scenario_file=args.replay)
+        print(f"replay ({spec.plant} plant, {spec.controller}): {res['status']} - {res['reason']}")
+        print(f"  max V_dot {res['max_vdot']:+.6g} at t = {res['max_vdot_t_s']:.3f} s; time samples with V_dot > tol: {res['positive_count']}")
+        print(f"  min barrier margin {res['barrier_min_margin']:+.4f} m")
+        return 0
+    if not args.out:
+        raise QuadloadError("--out is required for a campaign")
+    rep = run_verification(spec, Path(args.out), scheduler=args.scheduler, falsify_budget=args.falsify_budget)
+    lyap, bar = rep["lyapunov"], rep["barrier"]
+    print(f"{spec.controller} on the {spec.plant} plant, {spec.case}, {samples} samples (seed {seed}): "
+          f"{rep['rollouts_per_minute']:.0f} rollouts/min")
+    print(f"  barrier: {bar['violations']} violating samples, min margin {bar['min_margin']:+.4f} m")
+    print(f"  V_dot: max {lyap['max_vdot']:+.4g}, > tol ({lyap['tol']:g}) in {lyap['positive_fraction']:.2%} of the time "
+          f"and in {lyap['samples_with_positive_vdot']} of {samples} samples; two computations agree to "
+          f"{lyap['vdot_agreement']['max_relative_to_scale']:.2e} of max |V_dot|")
+    cert = rep.get("certificate")
+    if cert and "nonlinear_check" in cert:
+        nc = cert["nonlinear_check"]
+        per = ", ".join(f"level {lv['level']:g}: {lv['decays_as_certified_fraction']:.0%}" for lv in nc["per_level"] if lv["samples"])
+        print(f"  certificate (linearisation, decay {cert['gamma']:.3g}/s): nonlinear {spec.plant} rollouts from inside that decay as "
+              f"certified, by level of the ellipsoid: {per}")
+    print(f"  counterexamples saved: {len(rep['counterexamples'])}")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from toolkit.bench import main as bench_main
 
@@ -147,6 +191,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a value in every case, e.g. --set controller.k_f=0.05,0.05,0.1")
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("verify", help="sampling campaign: barrier invariance and V_dot, falsification, certificate, report")
+    _add_scenario_args(p)
+    p.add_argument("--controller", required=True, help="proposed, energy or lqr")
+    p.add_argument("--plant", default="design", choices=["design", "multibody"])
+    p.add_argument("--samples", default="256", help="number of Sobol samples (> 0)")
+    p.add_argument("--seed", default="0", help="integer seed of the scrambled Sobol sequence")
+    p.add_argument("--out", default=None, help="output directory (report.json, report.html, counterexamples/)")
+    p.add_argument("--scheduler", default="local", help="'serial', 'local' (a Dask LocalCluster, default) or tcp://HOST:PORT")
+    p.add_argument("--timeout", type=float, default=120.0, help="per-sample wall-time limit [s]")
+    p.add_argument("--falsify-budget", type=int, default=None, help="rollouts per falsification search (0: none)")
+    p.add_argument("--replay", default=None, help="re-run a counterexample scenario file instead of a campaign")
+    p.add_argument("--replay-index", default=None, help="re-run sample INDEX of the campaign (seed, index)")
+    p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("demo", help="the main job (what 'make demo' runs)")
     p.add_argument("--out", default="out/demo")

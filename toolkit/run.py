@@ -16,8 +16,10 @@ def system_for(scenario: Scenario) -> System:
     return build_system(scenario.plant, 1.0 / scenario.rates.plant_hz)
 
 
-def run_scenario(scenario: Scenario, controller: str | Controller, system: System | None = None) -> Trajectory:
-    """Simulate ``scenario`` with ``controller`` (a name or a built controller)."""
+def run_scenario(scenario: Scenario, controller: str | Controller, system: System | None = None,
+                 deadline: float | None = None) -> Trajectory:
+    """Simulate ``scenario`` with ``controller`` (a name or a built controller) on the multibody plant.
+    ``deadline``: see :func:`toolkit.simulate.simulate`."""
     system = system or system_for(scenario)
     ctl = make_controller(controller, scenario, system) if isinstance(controller, str) else controller
     y0 = scenario.initial_state(system.model.layout)
@@ -31,5 +33,5 @@ def run_scenario(scenario: Scenario, controller: str | Controller, system: Syste
     return simulate(
         system, ctl, y0, scenario.duration_s, np.asarray(scenario.task.set_point),
         scenario.inner.vector(), yaw_d=scenario.task.yaw, rates=scenario.rates, limits=scenario.limits,
-        disturbances=scenario.disturbances, meta=meta,
+        disturbances=scenario.disturbances, meta=meta, deadline=deadline,
     )

@@ -224,7 +224,7 @@ class Scenario:
         return y
 
 
-CONTROLLER_TABLES = ("controller", "pid", "lqr", "nmpc", "design")
+CONTROLLER_TABLES = ("controller", "pid", "lqr", "nmpc", "design", "verify")
 
 
 def load_scenario(case: str | Path, overrides: Sequence[str] = (), plant_overrides: Mapping[str, float] | None = None) -> Scenario:

@@ -54,6 +54,10 @@ class Controller(Protocol):
         """Current values of ``signal_names``."""
 
 
+class RunTimeout(Exception):
+    """A run passed its wall-time deadline."""
+
+
 class ControllerStop(Exception):
     """Raised by a controller that cannot go on; the run stops with ``status`` and ``reason``."""
 
@@ -279,8 +283,12 @@ def simulate(
     limits: Limits = Limits(),
     disturbances: tuple[Disturbance, ...] = (),
     meta: Mapping[str, object] | None = None,
+    deadline: float | None = None,
 ) -> Trajectory:
     """Run the closed loop from plant state ``y0`` for ``duration_s`` [s].
+
+    ``deadline`` (a ``time.perf_counter()`` value) bounds the wall time: past it the run raises
+    :class:`RunTimeout` (campaigns use it as a per-sample timeout).
 
     ``system`` is a :class:`toolkit.system.System` (the ``pin.aba`` plant, the twin's observation,
     tension and payload Functions, the inner loop). CasADi Functions are called through
@@ -341,6 +349,8 @@ def simulate(
     Y[0] = y0
     last = n - 1
     for i in range(n):
+        if deadline is not None and i % 1000 == 0 and time.perf_counter() > deadline:
+            raise RunTimeout(f"wall-time deadline passed at simulated t = {i * dt:.3f} s")
         y_buf[:] = Y[i]
         observe()
         tension()

@@ -1,0 +1,263 @@
+"""Sampling campaigns: evaluate samples serially or on Dask, identically.
+
+A campaign is a :class:`CampaignSpec` (a picklable description) and a list of sample indices.
+:func:`evaluate_index` rebuilds everything it needs from the spec in the process it runs in
+(cached per process), so a Dask worker, a retried task and a serial loop compute the same numbers
+for the same ``(seed, index)``. Results are per-sample summaries (small); the worst samples are
+replayed afterwards for their full trajectories.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from toolkit.controllers import make_controller
+from toolkit.design_model import DesignModel
+from toolkit.errors import QuadloadError
+from toolkit.run import run_scenario, system_for
+from toolkit.scenario import load_scenario
+from toolkit.simulate import RunTimeout
+from toolkit.state import DESIGN
+from verification import sampling
+from verification.rollout import DesignRollout, MultibodyVdot, multibody_margins, step_gap
+
+VDOT_BINS = np.concatenate([-np.logspace(1, -6, 29), [0.0], np.logspace(-6, 1, 29)])
+REGION_POINTS = 40  # states kept per sample where V_dot > tol (for "where it happens")
+CONTROLLERS_WITH_V = ("proposed", "energy", "lqr")
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    """Everything a worker needs to evaluate a sample (picklable, hashable)."""
+
+    case: str
+    controller: str
+    plant: str  # "design" | "multibody"
+    seed: int
+    samples: int
+    overrides: tuple[str, ...] = ()
+    timeout_s: float = 120.0
+    law_copy: str | None = None  # name of a planted fault (tests): see verification.faults
+
+    def validate(self) -> None:
+        if self.plant not in sampling.PLANTS:
+            raise QuadloadError(f"plant '{self.plant}' is unknown; valid: {', '.join(sampling.PLANTS)}")
+        if self.controller not in CONTROLLERS_WITH_V:
+            raise QuadloadError(f"controller '{self.controller}' has no Lyapunov candidate to verify; valid: {', '.join(CONTROLLERS_WITH_V)}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
+            raise QuadloadError(f"seed = {self.seed!r} must be an integer")
+        if isinstance(self.samples, bool) or not isinstance(self.samples, (int, np.integer)) or self.samples <= 0:
+            raise QuadloadError(f"samples = {self.samples!r} is out of range: must be an integer > 0")
+        if not (self.timeout_s > 0):
+            raise QuadloadError(f"timeout = {self.timeout_s!r} s is out of range: must be > 0")
+
+
+@dataclass
+class _Context:
+    scenario: object
+    box: sampling.SamplingBox
+    system: object
+    controller: object
+    design_rollout: DesignRollout | None = None
+    vdot_cache: dict = field(default_factory=dict)
+
+
+@lru_cache(maxsize=8)
+def context(spec: CampaignSpec) -> _Context:
+    """Scenario, sampling box, nominal system and controller of a spec (built once per process)."""
+    scenario = load_scenario(spec.case, list(spec.overrides))
+    box = sampling.SamplingBox.from_scenario(scenario)
+    system = system_for(scenario)
+    controller = make_controller(spec.controller, scenario, system)
+    if spec.law_copy is not None:
+        from verification.faults import planted
+
+        controller = planted(spec.law_copy, controller)
+    ctx = _Context(scenario=scenario, box=box, system=system, controller=controller)
+    if spec.plant == "design":
+        ctx.design_rollout = DesignRollout(controller, system.design, system.params, box.design_dt_s, box.duration_s,
+                                           scenario.task.k_c, system.params.thrust_max)
+    return ctx
+
+
+def evaluate_index(spec: CampaignSpec, index: int) -> dict:
+    """Evaluate sample ``index`` of ``spec``: a JSON-ready summary (no large arrays)."""
+    ctx = context(spec)
+    sample = sampling.sample_at(ctx.scenario, ctx.box, spec.plant, spec.seed, index)
+    t0 = time.perf_counter()
+    try:
+        data = rollout_sample(spec, ctx, sample, deadline=t0 + spec.timeout_s)
+    except RunTimeout as exc:
+        return {"index": index, "seed": spec.seed, "status": "timeout", "reason": str(exc), "wall_s": time.perf_counter() - t0,
+                "sample": sample.as_dict()}
+    out = summarise(data, ctx.box.vdot_tol, _disturbance_mask(data.t, sample))
+    out.update(index=index, seed=spec.seed, wall_s=time.perf_counter() - t0, sample=sample.as_dict())
+    return out
+
+
+def rollout_sample(spec: CampaignSpec, ctx: _Context, sample: sampling.Sample, deadline: float | None = None):
+    """The verification rollout of one sample (design or multibody)."""
+    from verification.rollout import RolloutData
+
+    if spec.plant == "design":
+        x0 = np.zeros(DESIGN.size)
+        x0[DESIGN.R_b], x0[DESIGN.R_b_dot] = sample.quad_position, sample.quad_velocity
+        x0[DESIGN.alpha], x0[DESIGN.beta] = sample.swing
+        x0[DESIGN.alpha_dot], x0[DESIGN.beta_dot] = sample.swing_rate
+        params = ctx.scenario.plant.with_overrides(sample.plant)
+        p_design = DesignModel.params_vector(params, params.cable_rest_length)
+        if params.quad_mass != ctx.system.params.quad_mass or params.payload_mass != ctx.system.params.payload_mass:
+            rollout = DesignRollout(ctx.controller, ctx.system.design, params, ctx.box.design_dt_s, ctx.box.duration_s,
+                                    ctx.scenario.task.k_c, params.thrust_max)
+        else:
+            rollout = ctx.design_rollout
+        return rollout(x0, ctx.controller.z0, p_design)
+    sc = sampling.sample_scenario(ctx.scenario, sample, ctx.box.duration_s)
+    true_system = system_for(sc)
+    # the controller knows only the nominal plant: it is built from the nominal scenario
+    traj = run_scenario(sc, ctx.controller, true_system, deadline=deadline)
+    key = sc.plant
+    if key not in ctx.vdot_cache:
+        if len(ctx.vdot_cache) > 4:
+            ctx.vdot_cache.clear()
+        ctx.vdot_cache[key] = MultibodyVdot(ctx.controller, true_system, sc.plant)
+    _, _, every = sc.rates.steps()
+    V, vdot = ctx.vdot_cache[key](traj, sc.disturbances, every, "L_hat" if ctx.controller.name == "proposed" else None)
+    margins = multibody_margins(traj, sc.task.k_c, sc.plant.thrust_max, ctx.controller)
+    from toolkit.state import design_state_from_obs
+    from verification import constraints
+
+    return RolloutData(t=traj.t, V=V, vdot=vdot, vdot_gap=step_gap(traj.t, V, vdot),
+                       margins=margins, margin_names=constraints.MULTIBODY_CONSTRAINTS,
+                       states=design_state_from_obs(traj.obs), z=traj.signals.get("L_hat", np.zeros(traj.t.size))[:, None],
+                       status=traj.status.value, reason=traj.reason, trajectory=traj)
+
+
+def _disturbance_mask(t: np.ndarray, sample: sampling.Sample) -> np.ndarray:
+    """True while a push acts, and for one swing period after it (the proof does not cover pushes)."""
+    mask = np.zeros(t.size, bool)
+    d = sample.disturbance
+    if d is not None:
+        mask = (t >= d.start_s) & (t < d.start_s + d.duration_s)
+    return mask
+
+
+def summarise(data, tol: float, pushed: np.ndarray) -> dict:
+    """Per-sample summary: V_dot statistics (outside pushes), the two V_dot's agreement, margins."""
+    from verification import constraints
+
+    n = data.t.size
+    vd = data.vdot
+    free = ~pushed[:n]
+    positive = (vd > tol) & free
+    scale = float(np.abs(vd).max()) if n else 0.0
+    diff = data.vdot_gap[free[: data.vdot_gap.size]] if n else np.zeros(0)
+    diff = diff[np.isfinite(diff)]
+    k = int(np.argmax(np.where(free, vd, -np.inf))) if n else 0
+    pos_idx = np.nonzero(positive)[0]
+    if pos_idx.size > REGION_POINTS:
+        pos_idx = pos_idx[np.linspace(0, pos_idx.size - 1, REGION_POINTS).astype(int)]
+    all_idx = np.linspace(0, n - 1, min(n, REGION_POINTS)).astype(int) if n else np.zeros(0, int)
+    worst = constraints.worst(data.margins, data.margin_names, data.t, data.states, constraints.DESIGN_LABELS)
+    return {
+        "status": data.status,
+        "reason": data.reason,
+        "n_time": int(n),
+        "max_vdot": float(vd[k]) if n else None,
+        "max_vdot_t_s": float(data.t[k]) if n else None,
+        "max_vdot_state": data.states[k].tolist() if n else None,
+        "positive_count": int(positive.sum()),
+        "pushed_count": int((~free).sum()),
+        "V0": float(data.V[0]) if n else None,
+        "V_end": float(data.V[-1]) if n else None,
+        "V_min": float(data.V.min()) if n else None,
+        "vdot_scale": scale,
+        "vdot_agreement": {"max_abs": float(diff.max()) if diff.size else 0.0,
+                           "p99_abs": float(np.percentile(diff, 99)) if diff.size else 0.0},
+        "vdot_hist": np.histogram(np.clip(vd[free], VDOT_BINS[0], VDOT_BINS[-1]), bins=VDOT_BINS)[0].tolist(),
+        "margins": worst,
+        "barrier_min_margin": float(data.margins[:, :3].min()) if n else None,
+        "positive_states": data.states[pos_idx].tolist(),
+        "positive_vdot": vd[pos_idx].tolist(),
+        "reference_states": data.states[all_idx].tolist(),
+        "final_state": data.states[-1].tolist() if n else None,
+    }
+
+
+# --- execution ------------------------------------------------------------------------------
+
+def run_serial(spec: CampaignSpec, indices: Sequence[int] | None = None, progress: Callable[[int, int], None] | None = None) -> list[dict]:
+    spec.validate()
+    indices = list(range(spec.samples)) if indices is None else list(indices)
+    out = []
+    for k, i in enumerate(indices):
+        out.append(evaluate_index(spec, i))
+        if progress:
+            progress(k + 1, len(indices))
+    return out
+
+
+def connect(scheduler: str | None, n_workers: int = 2):
+    """A Dask client: a new LocalCluster (``None`` / ``"local"``) or an existing scheduler address.
+    An unreachable address fails within 10 s, naming the address."""
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler in (None, "local"):
+        cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=50)
+        return Client(cluster)
+    if not scheduler.startswith(("tcp://", "tls://", "inproc://")):
+        raise QuadloadError(f"--scheduler '{scheduler}' must be 'serial', 'local' or an address like tcp://HOST:PORT")
+    try:
+        return Client(scheduler, timeout="10s")
+    except (OSError, TimeoutError) as exc:
+        raise QuadloadError(f"cannot reach the Dask scheduler at {scheduler} within 10 s ({type(exc).__name__})") from None
+
+
+def run_dask(spec: CampaignSpec, client, indices: Sequence[int] | None = None, retries: int = 2,
+             progress: Callable[[int, int], None] | None = None) -> list[dict]:
+    """Evaluate on a Dask cluster; a task whose worker dies is retried (Dask reschedules it), and
+    the results equal :func:`run_serial`'s for the same spec (every sample replays from its index)."""
+    from dask.distributed import as_completed
+
+    spec.validate()
+    indices = list(range(spec.samples)) if indices is None else list(indices)
+    futures = client.map(evaluate_index, [spec] * len(indices), indices, retries=retries, pure=False)
+    results: dict[int, dict] = {}
+    for k, fut in enumerate(as_completed(futures)):
+        res = fut.result()
+        results[res["index"]] = res
+        if progress:
+            progress(k + 1, len(indices))
+    return [results[i] for i in indices]
+
+
+def progress_printer(label: str) -> Callable[[int, int], None]:
+    """A one-line progress bar on stderr (updated in place on a terminal, every 10 % otherwise)."""
+    tty = sys.stderr.isatty()
+    start = time.perf_counter()
+    last = [-1]
+
+    def show(done: int, total: int) -> None:
+        frac = done / total
+        if not tty and math.floor(frac * 10) == last[0] and done != total:
+            return
+        last[0] = math.floor(frac * 10)
+        bar = "#" * int(30 * frac)
+        rate = done / max(time.perf_counter() - start, 1e-9)
+        end = "\n" if (done == total or not tty) else "\r"
+        print(f"{label} [{bar:<30}] {done}/{total} ({rate * 60:.0f}/min)", end=end, file=sys.stderr, flush=True)
+
+    return show
+
+
+def worker_pids(client) -> dict:
+    return client.run(os.getpid)

@@ -1,0 +1,106 @@
+"""Falsification: search, by optimisation, for initial states and parameters that maximise V_dot
+or minimise the barrier margin, starting from the worst samples of a campaign.
+
+The search runs over the sample's unit-cube coordinates u (the same map as the Sobol samples),
+with Nelder-Mead on the clipped point; every evaluation is a full rollout on the campaign's plant.
+Every counterexample (V_dot > tol outside pushes, or a barrier margin < 0) is saved as a scenario
+file that replays it: ``quadload verify --replay FILE`` (and, for the multibody plant,
+``quadload simulate --case FILE ...`` for its trajectory and animation).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import minimize
+
+from verification import sampling
+from verification.campaign import CampaignSpec, _disturbance_mask, context, rollout_sample
+
+OBJECTIVES = ("max_vdot", "min_barrier_margin")
+
+
+def objective_value(spec: CampaignSpec, u: np.ndarray, objective: str) -> tuple[float, dict]:
+    """(value to minimise, details) of the rollout at unit-cube point ``u``."""
+    ctx = context(spec)
+    sample = sampling.map_point(u, ctx.scenario, ctx.box, spec.plant)
+    data = rollout_sample(spec, ctx, sample, deadline=None)
+    free = ~_disturbance_mask(data.t, sample)
+    if objective == "max_vdot":
+        vd = np.where(free, data.vdot, -np.inf)
+        k = int(np.argmax(vd))
+        return -float(vd[k]), {"max_vdot": float(vd[k]), "t_s": float(data.t[k]), "status": data.status}
+    m = data.margins[:, :3].min(axis=1)
+    k = int(np.argmin(m))
+    return float(m[k]), {"min_barrier_margin": float(m[k]), "t_s": float(data.t[k]), "status": data.status}
+
+
+def falsify(spec: CampaignSpec, starts: Sequence[Sequence[float]], objective: str, budget: int, tol: float) -> list[dict]:
+    """From each start point, Nelder-Mead for ``budget`` evaluations; returns the best found per start."""
+    out = []
+    for u0 in starts:
+        best = {"value": np.inf}
+
+        def f(u):
+            val, info = objective_value(spec, np.clip(u, 0.0, 1.0), objective)
+            if val < best["value"]:
+                best.update(value=val, u=np.clip(u, 0.0, 1.0).tolist(), info=info)
+            return val
+
+        f0 = f(np.asarray(u0, float))
+        minimize(f, np.asarray(u0, float), method="Nelder-Mead",
+                 options={"maxfev": max(1, budget - 1), "xatol": 1e-4, "fatol": 1e-9, "initial_simplex": _simplex(u0)})
+        found = best["info"]
+        counter = (found.get("max_vdot", -np.inf) > tol) if objective == "max_vdot" else (found.get("min_barrier_margin", 1.0) < 0)
+        out.append({"objective": objective, "start_u": list(map(float, u0)), "start_value": float(f0), "u": best["u"],
+                    "value": float(best["value"]), **found, "counterexample": bool(counter)})
+    return out
+
+
+def _simplex(u0, step: float = 0.05) -> np.ndarray:
+    u0 = np.asarray(u0, float)
+    d = u0.size
+    simplex = np.tile(u0, (d + 1, 1))
+    for i in range(d):
+        simplex[i + 1, i] = u0[i] + step if u0[i] + step <= 1 else u0[i] - step
+    return simplex
+
+
+def save_counterexample(spec: CampaignSpec, found: dict, path: Path) -> dict:
+    """Write the counterexample's scenario file (a replayable overlay of the campaign's case)."""
+    from toolkit.simulate import atomic_write
+
+    ctx = context(spec)
+    sample = sampling.map_point(np.asarray(found["u"]), ctx.scenario, ctx.box, spec.plant)
+    lines = [
+        f"# Counterexample found by quadload verify ({found['objective']}: {found['value']:+.6g}), {spec.plant} plant.",
+        f"# Replay: quadload verify --replay {path} --controller {spec.controller} --plant {spec.plant}",
+        f'base = "{ctx.scenario.path.resolve()}"',
+        f'name = "{path.stem}"',
+        f"duration_s = {ctx.box.duration_s!r}",
+        "",
+        "[initial]",
+        f"quad_position = {list(sample.quad_position)!r}",
+        f"quad_velocity = {list(sample.quad_velocity)!r}",
+        f"swing = {list(sample.swing)!r}",
+        f"swing_rate = {list(sample.swing_rate)!r}",
+        "",
+        "[plant]",
+    ] + [f'"{k}" = {v!r}' for k, v in sample.plant.items()]
+    if sample.disturbance is not None:
+        d = sample.disturbance
+        lines += ["", "[[disturbance]]", f'body = "{d.body}"', f"start_s = {d.start_s!r}", f"duration_s = {d.duration_s!r}",
+                  f"force = {list(d.force)!r}"]
+    for over in spec.overrides:
+        lines.insert(2, f"# campaign override: --set {over}")
+    text = "\n".join(lines) + "\n"
+    atomic_write(path, lambda tmp: tmp.write_text(text))
+    replay = f"quadload verify --replay {path} --controller {spec.controller} --plant {spec.plant}"
+    if spec.overrides:
+        replay += "".join(f" --set {o}" for o in spec.overrides)
+    entry = {**found, "file": str(path), "replay": replay, "sample": sample.as_dict()}
+    if spec.plant == "multibody":
+        entry["simulate"] = f"quadload simulate --case {path} --controller {spec.controller} --out {path.with_suffix('')} --html"
+    return entry

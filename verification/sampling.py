@@ -1,0 +1,192 @@
+"""Seeded Sobol sampling of initial states, plant parameters and disturbances.
+
+A sample is a point u of the unit cube [0, 1)^d mapped affinely into the scenario's ``[verify]``
+box (initial state) and ``[verify.design]`` / ``[verify.multibody]`` ranges (parameters,
+disturbance). Point ``index`` of the scrambled Sobol sequence with ``seed`` is reproduced on its
+own (``Sobol(d, seed).fast_forward(index)``), so every sample replays from ``(seed, index)``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import qmc
+
+from toolkit.errors import QuadloadError
+from toolkit.scenario import Scenario, scenario_from_mapping
+from toolkit.simulate import Disturbance
+
+# unit-cube coordinates, in order
+DIMENSIONS = (
+    "x0", "y0", "z0", "vx0", "vy0", "vz0", "alpha0", "beta0", "alpha_dot0", "beta_dot0",
+    "payload_mass", "quad_mass", "cable_length", "cable_stiffness", "disturbance_N", "disturbance_t", "disturbance_dir",
+)
+PLANTS = ("design", "multibody")
+RANGE_KEYS = ("payload_mass", "quad_mass", "cable_length", "cable_stiffness", "disturbance_N")
+BOX_KEYS = ("duration_s", "position_fraction", "speed", "swing", "swing_rate", "vdot_tol", "design_dt_s")
+DISTURBANCE_WINDOW_S = (2.0, 10.0)
+DISTURBANCE_LENGTH_S = 0.2
+
+
+@dataclass(frozen=True)
+class SamplingBox:
+    """The [verify] table, validated: the box must stay inside the constraint set."""
+
+    duration_s: float
+    position_fraction: float
+    speed: float
+    swing: float
+    swing_rate: float
+    vdot_tol: float
+    design_dt_s: float
+    ranges: dict  # plant -> key -> (low, high)
+
+    @staticmethod
+    def from_scenario(scenario: Scenario) -> "SamplingBox":
+        t = scenario.tables.get("verify")
+        if not t:
+            raise QuadloadError(f"scenario {scenario.name} has no [verify] table")
+        for key in t:
+            if key not in BOX_KEYS + PLANTS:
+                raise QuadloadError(f"unknown scenario key 'verify.{key}'; valid: {', '.join(BOX_KEYS + PLANTS)}")
+        vals = {}
+        for key in BOX_KEYS:
+            v = t.get(key)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise QuadloadError(f"scenario 'verify.{key}' = {v!r} must be a finite number")
+            vals[key] = float(v)
+        if not 0 < vals["position_fraction"] < 1:
+            raise QuadloadError(f"scenario 'verify.position_fraction' = {vals['position_fraction']:g} is out of range: "
+                                "must be in (0, 1), or the sampling box leaves the barrier box |R_b,i| < k_c,i")
+        if not 0 <= vals["swing"] < math.pi / 2:
+            raise QuadloadError(f"scenario 'verify.swing' = {vals['swing']:g} rad is out of range: must be in [0, pi/2) "
+                                "(Assumption 1), or the sampling box leaves the constraint set")
+        for key in ("speed", "swing_rate", "vdot_tol"):
+            if vals[key] < 0:
+                raise QuadloadError(f"scenario 'verify.{key}' = {vals[key]:g} is out of range: must be >= 0")
+        for key in ("duration_s", "design_dt_s"):
+            if not vals[key] > 0:
+                raise QuadloadError(f"scenario 'verify.{key}' = {vals[key]:g} is out of range: must be > 0")
+        ranges = {}
+        for plant in PLANTS:
+            table = t.get(plant, {})
+            ranges[plant] = {}
+            for key in table:
+                if key not in RANGE_KEYS:
+                    raise QuadloadError(f"unknown scenario key 'verify.{plant}.{key}'; valid: {', '.join(RANGE_KEYS)}")
+            for key in RANGE_KEYS:
+                r = table.get(key)
+                if not (isinstance(r, list) and len(r) == 2 and all(isinstance(v, (int, float)) for v in r)):
+                    raise QuadloadError(f"scenario 'verify.{plant}.{key}' = {r!r} must be [low, high]")
+                low, high = float(r[0]), float(r[1])
+                positive = key != "disturbance_N"
+                if not (low <= high and (low > 0 if positive else low >= 0)):
+                    raise QuadloadError(f"scenario 'verify.{plant}.{key}' = [{low:g}, {high:g}] is out of range: "
+                                        f"need {'0 <' if positive else '0 <='} low <= high")
+                ranges[plant][key] = (low, high)
+            if ranges[plant]["cable_length"][0] <= scenario.plant.cable_min_length:
+                raise QuadloadError(f"scenario 'verify.{plant}.cable_length' must stay above cable.min_length = {scenario.plant.cable_min_length:g} m")
+        return SamplingBox(ranges=ranges, **vals)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One point of a campaign: where it starts, what plant it meets, what pushes it."""
+
+    seed: int
+    index: int
+    u: tuple[float, ...]  # unit-cube coordinates (DIMENSIONS)
+    quad_position: tuple[float, float, float]
+    quad_velocity: tuple[float, float, float]
+    swing: tuple[float, float]
+    swing_rate: tuple[float, float]
+    plant: dict  # params.toml dotted key -> value
+    disturbance: Disturbance | None
+
+    def as_dict(self) -> dict:
+        return {
+            "seed": self.seed, "index": self.index, "u": list(self.u),
+            "quad_position": list(self.quad_position), "quad_velocity": list(self.quad_velocity),
+            "swing": list(self.swing), "swing_rate": list(self.swing_rate), "plant": dict(self.plant),
+            "disturbance": None if self.disturbance is None else {
+                "body": self.disturbance.body, "start_s": self.disturbance.start_s,
+                "duration_s": self.disturbance.duration_s, "force": list(self.disturbance.force)},
+        }
+
+
+def unit_points(seed: int, start: int, count: int) -> np.ndarray:
+    """Points start .. start + count - 1 of the scrambled Sobol sequence with ``seed``."""
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
+        raise QuadloadError(f"seed = {seed!r} must be an integer")
+    sampler = qmc.Sobol(d=len(DIMENSIONS), scramble=True, seed=int(seed))
+    if start:
+        sampler.fast_forward(start)
+    return sampler.random(count)
+
+
+def map_point(u: np.ndarray, scenario: Scenario, box: SamplingBox, plant: str, seed: int = -1, index: int = -1) -> Sample:
+    """The sample at unit-cube point ``u`` (the map is affine per coordinate)."""
+    u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
+    c = dict(zip(DIMENSIONS, u))
+    k_c = np.asarray(scenario.task.k_c)
+
+    def sym(v, half):  # [0, 1] -> [-half, half]
+        return float((2 * v - 1) * half)
+
+    def lin(v, r):
+        return float(r[0] + v * (r[1] - r[0]))
+
+    rng = box.ranges[plant]
+    pos = tuple(sym(c[k], box.position_fraction * k_c[i]) for i, k in enumerate(("x0", "y0", "z0")))
+    vel = tuple(sym(c[k], box.speed) for k in ("vx0", "vy0", "vz0"))
+    swing = (sym(c["alpha0"], box.swing), sym(c["beta0"], box.swing))
+    swing_rate = (sym(c["alpha_dot0"], box.swing_rate), sym(c["beta_dot0"], box.swing_rate))
+    plant_params = {
+        "payload.mass": lin(c["payload_mass"], rng["payload_mass"]),
+        "quad.mass": lin(c["quad_mass"], rng["quad_mass"]),
+        "cable.rest_length": lin(c["cable_length"], rng["cable_length"]),
+        "cable.stiffness": lin(c["cable_stiffness"], rng["cable_stiffness"]),
+    }
+    magnitude = lin(c["disturbance_N"], rng["disturbance_N"])
+    disturbance = None
+    if magnitude > 0:
+        angle = 2 * math.pi * float(c["disturbance_dir"])
+        disturbance = Disturbance(
+            body="payload", start_s=lin(c["disturbance_t"], DISTURBANCE_WINDOW_S), duration_s=DISTURBANCE_LENGTH_S,
+            force=(magnitude * math.cos(angle), magnitude * math.sin(angle), 0.0))
+    return Sample(seed=seed, index=index, u=tuple(float(v) for v in u), quad_position=pos, quad_velocity=vel,
+                  swing=swing, swing_rate=swing_rate, plant=plant_params, disturbance=disturbance)
+
+
+def sample_at(scenario: Scenario, box: SamplingBox, plant: str, seed: int, index: int) -> Sample:
+    """Replay sample ``index`` of the campaign with ``seed``."""
+    if index < 0:
+        raise QuadloadError(f"sample index {index} must be >= 0")
+    return map_point(unit_points(seed, index, 1)[0], scenario, box, plant, seed, index)
+
+
+def samples(scenario: Scenario, box: SamplingBox, plant: str, seed: int, count: int) -> list[Sample]:
+    if not isinstance(count, (int, np.integer)) or count <= 0:
+        raise QuadloadError(f"samples = {count!r} is out of range: must be an integer > 0")
+    pts = unit_points(seed, 0, count)
+    return [map_point(p, scenario, box, plant, seed, i) for i, p in enumerate(pts)]
+
+
+def sample_scenario(base: Scenario, sample: Sample, duration_s: float) -> Scenario:
+    """The scenario of one sample: the base with this sample's initial state, plant and push."""
+    raw = copy.deepcopy(dict(base.raw))
+    raw["duration_s"] = duration_s
+    ini = raw.setdefault("initial", {})
+    ini["quad_position"] = list(sample.quad_position)
+    ini["quad_velocity"] = list(sample.quad_velocity)
+    ini["swing"] = list(sample.swing)
+    ini["swing_rate"] = list(sample.swing_rate)
+    raw["plant"] = {**raw.get("plant", {}), **sample.plant}
+    raw["disturbance"] = [] if sample.disturbance is None else [{
+        "body": sample.disturbance.body, "start_s": sample.disturbance.start_s,
+        "duration_s": sample.disturbance.duration_s, "force": list(sample.disturbance.force)}]
+    raw["name"] = f"{base.name}-sample-{sample.seed}-{sample.index}"
+    return scenario_from_mapping(raw, base.path)
