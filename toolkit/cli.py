@@ -94,6 +94,77 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_view(args) -> int:
+    """Simulate (or load) and play in the live meshcat viewer; see ``quadload view --help``."""
+    from toolkit.viz.live import check_options, view
+
+    check_options(args.port, args.loop, args.once, args.speed, args.fps, args.wait_s)
+    if (args.case is None) == (not args.trajectory):
+        raise QuadloadError("view needs either --case (with --controller or --compare) or --trajectory FILE, not both")
+    if args.case is not None:
+        runs, k_c, title = _view_simulate(args)
+    else:
+        runs, k_c, title = _view_load(args)
+    return view(runs, k_c, title, port=args.port, loop=args.loop, once=args.once, speed=args.speed,
+                fps=args.fps, wait_s=args.wait_s)
+
+
+def _view_simulate(args):
+    from toolkit.controllers import controller_names
+    from toolkit.run import run_scenario, system_for
+    from toolkit.scenario import load_scenario
+
+    if (args.controller is None) == (args.compare is None):
+        raise QuadloadError("view --case needs one of --controller NAME or --compare NAME,NAME,...")
+    if args.k_c is not None:
+        raise QuadloadError("--k-c is for --trajectory files; with --case the scenario's task.k_c is used (--set task.k_c=...)")
+    names = [args.controller] if args.controller else [n.strip() for n in args.compare.split(",") if n.strip()]
+    valid = controller_names()
+    for name in names:
+        if name not in valid:
+            raise QuadloadError(f"unknown controller '{name}'; valid: {', '.join(valid)}")
+    if len(set(names)) != len(names) or not names:
+        raise QuadloadError(f"--compare '{args.compare}' must list distinct controller names, e.g. pid,proposed")
+    scenario = load_scenario(args.case, args.overrides)
+    system = system_for(scenario)
+    runs = []
+    for name in names:
+        traj = run_scenario(scenario, name, system)
+        print(f"simulated {scenario.name} / {name}: {traj.status.value}, {traj.reason}")
+        runs.append((name, traj))
+    return runs, scenario.task.k_c, f"{scenario.name}: {' vs '.join(names)}"
+
+
+def _view_load(args):
+    from toolkit.scenario import parse_value
+    from toolkit.simulate import load_trajectory
+    from toolkit.viz.animation import run_label
+
+    if args.controller or args.compare or args.overrides:
+        raise QuadloadError("--controller, --compare and --set go with --case, not with --trajectory")
+    runs, k_cs = [], []
+    for path in args.trajectory:
+        traj = load_trajectory(path)
+        label = run_label(traj, default=Path(path).stem)
+        base, n = label, 2
+        while label in [r[0] for r in runs]:
+            label, n = f"{base}-{n}", n + 1
+        runs.append((label, traj))
+        k_cs.append(traj.meta.get("k_c"))
+    if args.k_c is not None:
+        value = parse_value(args.k_c)
+        k_c = value if isinstance(value, list) else [value]
+    elif all(k is not None for k in k_cs):
+        k_c = k_cs[0]
+        if any(list(k) != list(k_c) for k in k_cs):
+            raise QuadloadError(f"the trajectory files have different barrier boxes k_c {k_cs}; pass --k-c X,Y,Z")
+    else:
+        missing = args.trajectory[[k is None for k in k_cs].index(True)]
+        raise QuadloadError(f"trajectory file {missing} does not record k_c; pass --k-c X,Y,Z [m]")
+    scenario = runs[0][1].meta.get("scenario", "trajectory")
+    return runs, k_c, f"{scenario}: {' vs '.join(r[0] for r in runs)}"
+
+
 def cmd_bench(args) -> int:
     from toolkit.bench import main as bench_main
 
@@ -110,6 +181,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--html", action="store_true", help="also write a self-contained animation.html")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("view", help="play a run (or several) in the live meshcat viewer on 127.0.0.1",
+                       description="Simulate a scenario (--case with --controller, or --compare for several "
+                       "controllers, each quad in its own colour) or load --trajectory files, serve the meshcat "
+                       "viewer on 127.0.0.1, print its URL and play in real time. Nothing opens a browser.")
+    p.add_argument("--case", default=None, help="scenario name or .toml path (simulates)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario value (repeatable; with --case)")
+    p.add_argument("--controller", default=None, help="controller to simulate (with --case)")
+    p.add_argument("--compare", default=None, metavar="A,B,...", help="several controllers side by side (with --case)")
+    p.add_argument("--trajectory", action="append", default=[], metavar="FILE",
+                   help="trajectory.npz written by 'quadload simulate' (repeat to compare several)")
+    p.add_argument("--k-c", dest="k_c", default=None, metavar="X,Y,Z",
+                   help="barrier box [m] for trajectory files that do not record it")
+    p.add_argument("--port", type=int, default=7000,
+                   help="first web port to try on 127.0.0.1 (the next free one of 20 is taken; 0: any free port)")
+    p.add_argument("--loop", action="store_true", help="replay until Ctrl-C")
+    p.add_argument("--once", action="store_true", help="exit after one pass (scripts, tests)")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed, 1 = real time")
+    p.add_argument("--fps", type=float, default=30.0, help="frames per second sent to the browser")
+    p.add_argument("--wait-s", dest="wait_s", type=float, default=30.0,
+                   help="before playing, wait up to this long for a browser to connect (0: play at once)")
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("demo", help="the main job (what 'make demo' runs)")
     p.add_argument("--out", default="out/demo")
