@@ -120,6 +120,13 @@ class Chromium:
         if result.get("errorText"):
             raise CdpError(f"navigating to {url}: {result['errorText']}")
 
+    def add_init_script(self, source: str) -> str:
+        """Run ``source`` in every new document before its own scripts; returns an id for removal."""
+        return self.call("Page.addScriptToEvaluateOnNewDocument", source=source)["identifier"]
+
+    def remove_init_script(self, identifier: str) -> None:
+        self.call("Page.removeScriptToEvaluateOnNewDocument", identifier=identifier)
+
     def evaluate(self, expression: str):
         """The JSON value of a JavaScript expression in the page (exceptions raise CdpError)."""
         result = self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)

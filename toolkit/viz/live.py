@@ -32,6 +32,7 @@ from toolkit.viz.scene import DEFAULT_FPS, ROOT, Scene, check_fps
 
 DEFAULT_PORT = 7000  # meshcat's default web port
 PORT_TRIES = 20  # ports tried from --port upwards before giving up with a clear error
+CONNECT_GRACE_S = 1.0  # [s] after a browser connects, before playing: it builds the scene meanwhile
 LIVE_NOTE = "drag: orbit, right-drag: pan, scroll: zoom; playback is driven by quadload view"
 
 
@@ -220,6 +221,8 @@ def view(runs: Sequence[tuple[str, Trajectory]], k_c, title: str, port: int = DE
                 deadline = time.monotonic() + wait_s
                 while server.window.clients() == 0 and time.monotonic() < deadline:
                     time.sleep(0.1)
+                if server.window.clients():
+                    time.sleep(CONNECT_GRACE_S)
             passes = 0
             while True:
                 out(f"playing {scene.duration():.2f} s at {speed:g}x real time ({scene.fps:g} frames/s)")
