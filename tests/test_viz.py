@@ -212,6 +212,19 @@ def test_cable_spans_quad_centre_to_payload(rng):
     np.testing.assert_allclose(np.linalg.norm(m[:, :3, 2], axis=1), np.linalg.norm(d, axis=1), rtol=1e-12)
 
 
+def test_frames_stop_at_the_last_finite_sample(short_run):
+    import dataclasses
+
+    obs = short_run.obs.copy()
+    obs[-3:, OBS.R_b] = np.nan  # as a run that ended on a non-finite state could leave it
+    broken = dataclasses.replace(short_run, obs=obs)
+    (run,) = Scene([("broken", broken)], k_c=(5, 5, 2.5), fps=30).runs
+    assert run.time[-1] == pytest.approx(short_run.t[-4]) and np.all(np.isfinite(run.quad))
+    obs = np.full_like(short_run.obs, np.nan)
+    with pytest.raises(QuadloadError, match="trajectory 'broken' has no finite sample to show"):
+        Scene([("broken", dataclasses.replace(short_run, obs=obs))], k_c=(5, 5, 2.5))
+
+
 # --- the recorded animation --------------------------------------------------------------------
 
 def _commands(scene, loop=False):
@@ -415,3 +428,21 @@ def test_live_page_is_the_static_page_without_the_inlined_viewer(short_run):
     static = animation_html(scene, "t")
     assert 'src="main.min.js"' not in static and "viewer.connect()" not in static
     assert "var quadloadCommands = [" in static
+
+
+def test_view_once_is_headless_safe(monkeypatch, capsys):
+    """No display, no browser: --once plays a --compare run through and returns; nothing opens a browser."""
+    import webbrowser
+
+    def no_browser(*a, **k):
+        raise AssertionError("the viewer tried to open a browser")
+
+    for name in ("open", "open_new", "open_new_tab"):
+        monkeypatch.setattr(webbrowser, name, no_browser)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    code = main(["view", "--case", "case1", "--compare", "pid,proposed", "--set", "duration_s=0.4",
+                 "--once", "--wait-s", "0", "--port", "0", "--speed", "4"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "simulated case1 / pid" in out and "simulated case1 / proposed" in out
+    assert "meshcat viewer: open http://127.0.0.1:" in out and "played once" in out

@@ -79,6 +79,8 @@ def cmd_simulate(args) -> int:
     print(_summary_line(args.controller, m))
     print(f"  {m['reason']}")
     print(f"wrote {Path(args.out) / 'trajectory.npz'} and {Path(args.out) / 'metrics.json'}")
+    if args.html:
+        print(f"wrote {Path(args.out) / 'animation.html'} (self-contained: open it in a browser)")
     return 0
 
 

@@ -8,7 +8,8 @@ no network.
 
 Frames are sampled at ``fps`` (default 30 per second, :data:`toolkit.viz.scene.DEFAULT_FPS`) from
 the 1 kHz trajectory; floats are packed in single precision (7 significant digits, 1 um at 10 m).
-A 30 s run is about 1.5 MB, of which 0.85 MB is meshcat's viewer (see the issue-6 report).
+A 30 s run is about 1.3 MB (Case 1 with the proposed controller: 1,331,778 bytes, 901 frames),
+of which 0.85 MB is meshcat's viewer; each further run in a comparison adds about 0.46 MB.
 Files are written whole or not at all (:func:`toolkit.simulate.atomic_write`).
 """
 

@@ -422,7 +422,7 @@ class _PathOnly:
 
 def _unscaled(m: np.ndarray) -> np.ndarray:
     out = m.copy()
-    out[:3, :3] /= np.linalg.norm(m[:3, :3], axis=0)[None, :]
+    out[:3, :3] /= np.maximum(np.linalg.norm(m[:3, :3], axis=0), 1e-12)[None, :]  # a zero-length cable keeps its axis
     return out
 
 
