@@ -227,7 +227,7 @@ def test_frames_stop_at_the_last_finite_sample(short_run):
 
 # --- the recorded animation --------------------------------------------------------------------
 
-def _commands(scene, loop=False):
+def _commands(scene):
     rec = CommandRecorder(float_precision="double")
     scene.draw(rec.visualizer())
     from meshcat.commands import SetAnimation

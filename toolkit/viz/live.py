@@ -92,8 +92,11 @@ class LiveServer:
         )
         log.close()
         try:
-            proc.stdin.write(page.encode("utf-8"))
-            proc.stdin.close()
+            try:
+                proc.stdin.write(page.encode("utf-8"))
+                proc.stdin.close()
+            except BrokenPipeError:  # the server died at once: its log says why, below
+                pass
             lines = _read_lines(proc, ("zmq_url", "web_url"), start_timeout_s)
         except BaseException:
             _stop(proc)

@@ -33,6 +33,7 @@ import meshcat.geometry as mg
 import numpy as np
 import pinocchio as pin
 from meshcat.animation import Animation
+from meshcat.path import Path as MeshcatPath
 
 from toolkit.errors import QuadloadError
 from toolkit.model import QuadPayloadModel, load_model
@@ -415,8 +416,6 @@ class _PathOnly:
     """What Animation.at_frame needs of a Visualizer: its path."""
 
     def __init__(self, parts: tuple[str, ...]):
-        from meshcat.path import Path as MeshcatPath
-
         self.path = MeshcatPath(parts)
 
 
