@@ -9,6 +9,7 @@ the simulator uses, (c) the CasADi twin's step called per step from Python (plai
 from __future__ import annotations
 
 import json
+import os
 import platform
 import statistics
 import time
@@ -86,7 +87,53 @@ def bench_plant(seconds: float = 30.0) -> dict[str, float]:
     return res
 
 
+def bench_verify(design_samples: int = 64, multibody_samples: int = 8) -> dict[str, float]:
+    """Verification rollouts of 20 s per minute: both plants, serial and on a 2-worker LocalCluster,
+    in one run (Case 2, proposed, Table 1 gains, with V, V_dot and margins evaluated). Rollouts that
+    stop early (the barrier is left) count by their simulated time, in 20 s units. The cluster's
+    start-up is reported separately."""
+    from verification.campaign import CampaignSpec, connect, context, run_dask, run_serial
+
+    res: dict[str, float] = {}
+    for plant, n in (("design", design_samples), ("multibody", multibody_samples)):
+        spec = CampaignSpec(case="case2", controller="proposed", plant=plant, seed=0, samples=n)
+        spec_dt = 0.005 if plant == "design" else 0.001
+        context(spec)  # build once, outside the timing (as a worker does once)
+        run_serial(spec, indices=[0])
+        t0 = time.perf_counter()
+        out = run_serial(spec)
+        wall = time.perf_counter() - t0
+        # a rollout that stops early (a barrier crossed) is cheaper: count simulated time, in 20 s units
+        sim = sum(r["n_time"] for r in out) * spec_dt
+        res[f"{plant}_serial_rollouts_per_min"] = 60.0 * (sim / 20.0) / wall
+        res[f"{plant}_mean_simulated_s"] = sim / n
+        t0 = time.perf_counter()
+        client = connect("local")
+        res[f"{plant}_cluster_start_s"] = time.perf_counter() - t0
+        try:
+            run_dask(spec, client, indices=[0, 1])  # warm the workers' caches
+            t1 = time.perf_counter()
+            out = run_dask(spec, client, indices=list(range(2, 2 + 2 * n)))
+            sim = sum(r["n_time"] for r in out) * spec_dt
+            res[f"{plant}_localcluster_rollouts_per_min"] = 60.0 * (sim / 20.0) / (time.perf_counter() - t1)
+        finally:
+            cluster = client.cluster
+            client.close()
+            cluster.close()
+        res[f"{plant}_localcluster_over_serial"] = res[f"{plant}_localcluster_rollouts_per_min"] / res[f"{plant}_serial_rollouts_per_min"]
+    res["rollout_duration_s"] = 20.0
+    res["machine"] = f"{platform.machine()} {platform.python_version()}, {os.cpu_count()} cores"
+    return res
+
+
 def main(args) -> int:
+    if args.what == "verify":
+        res = bench_verify()
+        print("verification rollouts of 20 s (Case 2, proposed), per minute:")
+        for plant in ("design", "multibody"):
+            print(f"  {plant:<9} serial {res[plant + '_serial_rollouts_per_min']:8.0f}   LocalCluster (2 workers) "
+                  f"{res[plant + '_localcluster_rollouts_per_min']:8.0f}   ratio {res[plant + '_localcluster_over_serial']:.2f}   "
+                  f"(cluster start {res[plant + '_cluster_start_s']:.1f} s; mean simulated {res[plant + '_mean_simulated_s']:.1f} s)")
     if args.what == "plant":
         res = bench_plant(args.seconds)
         print(f"plant alone, {res['simulated_s']:g} s at 1 kHz ({res['steps']} steps), median of {REPEATS} runs:")
@@ -99,6 +146,6 @@ def main(args) -> int:
 
         path = Path(args.json_path)
         old = json.loads(path.read_text()) if path.is_file() else {}
-        old.update({f"plant_{k}": v for k, v in res.items()})
+        old.update({f"{args.what}_{k}": v for k, v in res.items()})
         write_json(path, old)
     return 0

@@ -85,20 +85,33 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """The main job: a plant sanity check, then the reproduction of the paper's Cases 1-3."""
+    """The main job: a plant sanity check, the reproduction of the paper's Cases 1-3, and two
+    small verification campaigns (design model and multibody plant)."""
     from toolkit.report import reproduce
+    from verification.campaign import CampaignSpec
+    from verification.verify import run_verification
 
     out = Path(args.out)
-    print("quadload demo (1/2): the plant alone, rotors off and at open-loop hover thrust (scenario 'swing')")
+    print("quadload demo (1/3): the plant alone, rotors off and at open-loop hover thrust (scenario 'swing')")
     for controller in ("uncontrolled", "hover"):
         m = simulate_to(out / "plant" / controller, "swing", controller, [])
         print("  " + _summary_line(controller, m))
-    print("quadload demo (2/2): the paper's Cases 1-3, every controller, multibody plant")
+    print("quadload demo (2/3): the paper's Cases 1-3, every controller, multibody plant")
     tables = reproduce(out / "reproduce", args.controllers.split(",") if args.controllers else _closed_loop_names(), [],
                        log=lambda s: print(s))
     held = sum(c["holds"] for c in tables["claims"])
-    print(f"the paper's claims: {held} of {len(tables['claims'])} hold in this run")
-    print(f"report: {out / 'reproduce' / 'index.html'} (tables.md beside it)")
+    print(f"  the paper's claims: {held} of {len(tables['claims'])} hold in this run")
+    print("quadload demo (3/3): verification of the paper's controller, Case 2, Table 1 gains")
+    reports = []
+    for plant, samples, budget in (("design", 64, 30), ("multibody", 12, 3)):
+        spec = CampaignSpec(case="case2", controller="proposed", plant=plant, seed=0, samples=samples)
+        rep = run_verification(spec, out / "verify" / plant, scheduler="local", falsify_budget=budget, log=lambda s: None)
+        lyap, bar = rep["lyapunov"], rep["barrier"]
+        print(f"  {plant:<9} {samples} samples: barrier violated in {bar['violations']}, min margin {bar['min_margin']:+.4f} m; "
+              f"V_dot > tol in {lyap['positive_fraction']:.1%} of the time, max {lyap['max_vdot']:+.3g}; "
+              f"{len(rep['counterexamples'])} counterexamples")
+        reports.append(out / "verify" / plant / "report.html")
+    print(f"reports: {out / 'reproduce' / 'index.html'}, " + ", ".join(str(r) for r in reports))
     return 0
 
 
@@ -314,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=lambda a: print("\n".join(__import__("toolkit.scenario", fromlist=["x"]).available_cases())) or 0)
 
     p = sub.add_parser("bench", help="benchmarks (plant)")
-    p.add_argument("what", nargs="?", default="plant", choices=["plant"])
+    p.add_argument("what", nargs="?", default="plant", choices=["plant", "verify"])
     p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
     p.add_argument("--seconds", type=float, default=30.0, help="simulated time per measurement [s]")
     p.set_defaults(func=cmd_bench)
