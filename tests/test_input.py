@@ -23,9 +23,9 @@ from toolkit.scenario import load_scenario, parse_value
         ("initial.swing=1.5708,0", "'initial.swing[0]' (alpha) = 1.5708 rad is out of range: |alpha| must be < pi/2"),
         ("initial.swing=0,-2", "'initial.swing[1]' (beta) = -2 rad is out of range"),
         ("initial.quad_position=nan,0,0", "'initial.quad_position[0]' = nan must be finite"),
-        ("initial.foo=1", "unknown scenario key 'initial.foo': no 'foo' in initial; valid: cable_length"),
+        ("initial.foo=1", "unknown scenario key 'initial.foo' (--set): no 'foo' in initial; valid: cable_length"),
         ("plant.cable.colour=1", "unknown scenario key 'plant.cable.colour'"),
-        ("nosuch.key=1", "unknown scenario key 'nosuch.key': no 'nosuch' in the top level"),
+        ("nosuch.key=1", "unknown scenario key 'nosuch.key' (--set): no 'nosuch' in the top level"),
         ("initial.swing=1,2,3", "needs 2 values, got 3"),
         ("rates.position_hz=300", "rates.position_hz = 300 Hz must divide rates.plant_hz"),
         ("task.set_point=6,0,0", "'task.set_point[0]' = 6 m is outside its barrier"),
@@ -84,3 +84,29 @@ def test_console_script_help():
     result = subprocess.run([sys.executable, "-m", "toolkit.cli", "--help"], capture_output=True, text=True)
     assert result.returncode == 0
     assert "simulate" in result.stdout
+
+
+def test_gains_overlay_applies_before_set(tmp_path):
+    overlay = tmp_path / "tuned.toml"
+    overlay.write_text("[meta]\nsource = 'test'\n\n[controller]\nk_f = [0.2, 0.3, 0.4]\nk_d = [1.0, 1.0, 1.0]\n\n[plant]\n\"payload.mass\" = 0.1\n")
+    sc = load_scenario("case1", ["controller.k_d=2,2,2"], gains=[overlay])
+    assert sc.tables["controller"]["k_f"] == [0.2, 0.3, 0.4]
+    assert sc.tables["controller"]["k_d"] == [2.0, 2.0, 2.0]  # --set wins
+    assert sc.plant.payload_mass == 0.1
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[controller]\nk_q = [1, 2, 3]\n")
+    with pytest.raises(QuadloadError, match="unknown scenario key 'controller.k_q' \\(gains file bad.toml\\)"):
+        load_scenario("case1", gains=[bad])
+    with pytest.raises(QuadloadError, match="gains file .*missing.toml not found"):
+        load_scenario("case1", gains=[tmp_path / "missing.toml"])
+
+
+def test_written_files_get_the_umask_mode(tmp_path):
+    import os
+
+    from toolkit.simulate import atomic_write
+
+    atomic_write(tmp_path / "x.txt", lambda p: p.write_text("x"))
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "x.txt").stat().st_mode & 0o777 == 0o666 & ~umask

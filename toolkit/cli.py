@@ -16,6 +16,8 @@ def _add_scenario_args(p: argparse.ArgumentParser, case_default: str | None = No
                    help="scenario name in examples/scenarios (case1, case2, case3, ...) or a .toml path")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario value, e.g. --set controller.k_h=3,3,3 (repeatable)")
+    p.add_argument("--gains", action="append", default=[], metavar="FILE",
+                   help="a gains overlay (TOML, e.g. from 'quadload design'), applied before --set (repeatable)")
 
 
 def write_json(path: Path, data) -> None:
@@ -38,14 +40,14 @@ def _json_default(value):
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
-def simulate_to(out: Path, case: str, controller: str, overrides: list[str], html: bool = False) -> dict:
+def simulate_to(out: Path, case: str, controller: str, overrides: list[str], html: bool = False, gains=()) -> dict:
     """Run one scenario and write ``trajectory.npz`` and ``metrics.json`` (and ``animation.html``)."""
     from toolkit import metrics
     from toolkit.run import run_scenario, system_for
     from toolkit.scenario import load_scenario
     from toolkit.simulate import save_trajectory
 
-    scenario = load_scenario(case, overrides)
+    scenario = load_scenario(case, overrides, gains=gains)
     system = system_for(scenario)
     t0 = time.perf_counter()
     traj = run_scenario(scenario, controller, system)
@@ -75,7 +77,7 @@ def _summary_line(name: str, m: dict) -> str:
 
 
 def cmd_simulate(args) -> int:
-    m = simulate_to(Path(args.out), args.case, args.controller, args.overrides, html=args.html)
+    m = simulate_to(Path(args.out), args.case, args.controller, args.overrides, html=args.html, gains=args.gains)
     print(_summary_line(args.controller, m))
     print(f"  {m['reason']}")
     print(f"wrote {Path(args.out) / 'trajectory.npz'} and {Path(args.out) / 'metrics.json'}")
@@ -132,7 +134,7 @@ def cmd_reproduce(args) -> int:
             raise QuadloadError(f"unknown controller '{n}'; valid: {', '.join(valid)}")
     out = Path(args.out)
     print(f"quadload reproduce: cases 1-3 x {', '.join(names)} on the multibody plant -> {out}")
-    tables = reproduce(out, names, args.overrides)
+    tables = reproduce(out, names, args.overrides, gains=args.gains)
     held = sum(c["holds"] for c in tables["claims"])
     print(f"the paper's claims: {held} of {len(tables['claims'])} hold in this run (see {out / 'tables.md'})")
     print(f"wrote {out / 'index.html'}, tables.md, tables.json, figures/ ({tables['wall_time_s']:.1f} s)")
@@ -155,7 +157,7 @@ def cmd_verify(args) -> int:
     if samples <= 0:
         raise QuadloadError(f"--samples = {samples} is out of range: must be > 0")
     spec = CampaignSpec(case=args.case, controller=args.controller, plant=args.plant, seed=seed, samples=samples,
-                        overrides=tuple(args.overrides), timeout_s=args.timeout)
+                        overrides=tuple(args.overrides), timeout_s=args.timeout, gains=tuple(str(Path(g).resolve()) for g in args.gains))
     spec.validate()
     if args.replay or args.replay_index is not None:
         res = replay(spec, index=None if args.replay else _int_arg("replay-index", args.replay_index), scenario_file=args.replay)
@@ -214,7 +216,7 @@ def _view_simulate(args):
             raise QuadloadError(f"unknown controller '{name}'; valid: {', '.join(valid)}")
     if len(set(names)) != len(names) or not names:
         raise QuadloadError(f"--compare '{args.compare}' must list distinct controller names, e.g. pid,proposed")
-    scenario = load_scenario(args.case, args.overrides)
+    scenario = load_scenario(args.case, args.overrides, gains=args.gains)
     system = system_for(scenario)
     runs = []
     for name in names:
@@ -276,6 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controllers", default=None, help="comma-separated subset (default: all closed-loop controllers)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a value in every case, e.g. --set controller.k_f=0.05,0.05,0.1")
+    p.add_argument("--gains", action="append", default=[], metavar="FILE", help="gains overlay applied to every case (repeatable)")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("verify", help="sampling campaign: barrier invariance and V_dot, falsification, certificate, report")
@@ -299,6 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--case", default=None, help="scenario name or .toml path (simulates)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario value (repeatable; with --case)")
+    p.add_argument("--gains", action="append", default=[], metavar="FILE", help="gains overlay (with --case; repeatable)")
     p.add_argument("--controller", default=None, help="controller to simulate (with --case)")
     p.add_argument("--compare", default=None, metavar="A,B,...", help="several controllers side by side (with --case)")
     p.add_argument("--trajectory", action="append", default=[], metavar="FILE",

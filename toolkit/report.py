@@ -48,7 +48,7 @@ def _load_paper() -> dict:
 
 
 def reproduce(out: Path, controllers: Sequence[str], overrides: Sequence[str] = (),
-              log: Callable[[str], None] = print, animations: bool = True) -> dict:
+              log: Callable[[str], None] = print, animations: bool = True, gains: Sequence[str] = ()) -> dict:
     """Run every case with every controller and write the report; returns tables.json's content."""
     out = Path(out)
     results: dict[str, dict[str, dict]] = {}
@@ -57,7 +57,7 @@ def reproduce(out: Path, controllers: Sequence[str], overrides: Sequence[str] = 
     t_start = time.perf_counter()
     first_fig = {"case1": 3, "case2": 9}
     for case in CASES:
-        scenario = load_scenario(case, overrides)
+        scenario = load_scenario(case, overrides, gains=gains)
         system = system_for(scenario)
         hover = scenario.plant.total_mass * scenario.plant.gravity
         trajs = {}

@@ -84,35 +84,69 @@ def parse_value(text: str):
     return text
 
 
+def set_key(raw: dict, key: str, value, source: str = "--set") -> None:
+    """Set an existing dotted key of the merged scenario mapping (``plant.*`` takes any
+    params.toml key). Unknown keys and wrong list lengths are errors naming the key."""
+    parts = key.strip().split(".")
+    if parts[0] == "plant":
+        dotted = ".".join(parts[1:])
+        if dotted not in PLANT_PARAM_KEYS:
+            raise QuadloadError(f"unknown scenario key '{key}' ({source}); plant keys: {', '.join('plant.' + k for k in PLANT_PARAM_KEYS)}")
+        raw.setdefault("plant", {})[dotted] = value
+        return
+    table = raw
+    for depth, part in enumerate(parts):
+        if not isinstance(table, dict) or part not in table:
+            where = ".".join(parts[:depth]) or "the top level"
+            valid = ", ".join(sorted(table)) if isinstance(table, dict) else "(not a table)"
+            raise QuadloadError(f"unknown scenario key '{key}' ({source}): no '{part}' in {where}; valid: {valid}")
+        if depth == len(parts) - 1:
+            old = table[part]
+            if isinstance(old, dict):
+                raise QuadloadError(f"scenario key '{key}' ({source}) is a table; set one of its keys: {', '.join(sorted(old))}")
+            if isinstance(old, list) and isinstance(value, list) and len(old) != len(value):
+                raise QuadloadError(f"scenario key '{key}' ({source}) needs {len(old)} values, got {len(value)}")
+            table[part] = value
+        else:
+            table = table[part]
+
+
 def apply_overrides(raw: dict, overrides: Sequence[str]) -> dict:
     """Apply ``key=value`` overrides to the merged scenario mapping (in place) and return it."""
     for item in overrides:
         if "=" not in item:
             raise QuadloadError(f"--set '{item}' must look like section.key=value")
         key, text = item.split("=", 1)
-        parts = key.strip().split(".")
-        if parts[0] == "plant":
-            dotted = ".".join(parts[1:])
-            if dotted not in PLANT_PARAM_KEYS:
-                raise QuadloadError(f"unknown scenario key '{key}'; plant keys: {', '.join('plant.' + k for k in PLANT_PARAM_KEYS)}")
-            raw.setdefault("plant", {})[dotted] = parse_value(text)
-            continue
-        table = raw
-        for depth, part in enumerate(parts):
-            last = depth == len(parts) - 1
-            if not isinstance(table, dict) or part not in table:
-                where = ".".join(parts[:depth]) or "the top level"
-                valid = ", ".join(sorted(table)) if isinstance(table, dict) else "(not a table)"
-                raise QuadloadError(f"unknown scenario key '{key}': no '{part}' in {where}; valid: {valid}")
-            if last:
-                old, new = table[part], parse_value(text)
-                if isinstance(old, dict):
-                    raise QuadloadError(f"scenario key '{key}' is a table; set one of its keys: {', '.join(sorted(old))}")
-                if isinstance(old, list) and isinstance(new, list) and len(old) != len(new):
-                    raise QuadloadError(f"scenario key '{key}' needs {len(old)} values, got {len(new)}")
-                table[part] = new
-            else:
-                table = table[part]
+        set_key(raw, key, parse_value(text))
+    return raw
+
+
+def flatten(table: Mapping, prefix: str = "") -> dict:
+    """Dotted keys of a nested mapping (``[plant]`` keys are already dotted)."""
+    out = {}
+    for key, value in table.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping) and not name.startswith("plant"):
+            out.update(flatten(value, name + "."))
+        elif isinstance(value, Mapping):
+            out.update({f"plant.{k}": v for k, v in value.items()})
+        else:
+            out[name] = value
+    return out
+
+
+def apply_gains(raw: dict, path: str | Path) -> dict:
+    """Apply a gains overlay (a TOML file of scenario tables, as ``quadload design`` writes)."""
+    path = Path(path)
+    if not path.is_file():
+        raise QuadloadError(f"gains file {path} not found")
+    try:
+        overlay = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise QuadloadError(f"gains file {path} is not valid TOML: {exc}") from None
+    overlay.pop("meta", None)  # provenance, not scenario values
+    for key, value in flatten(overlay).items():
+        set_key(raw, key, value, source=f"gains file {path.name}")
     return raw
 
 
@@ -227,10 +261,14 @@ class Scenario:
 CONTROLLER_TABLES = ("controller", "pid", "lqr", "nmpc", "design", "verify")
 
 
-def load_scenario(case: str | Path, overrides: Sequence[str] = (), plant_overrides: Mapping[str, float] | None = None) -> Scenario:
-    """Load, merge, override and validate a scenario (by name in ``examples/scenarios`` or path)."""
+def load_scenario(case: str | Path, overrides: Sequence[str] = (), plant_overrides: Mapping[str, float] | None = None,
+                  gains: Sequence[str | Path] = ()) -> Scenario:
+    """Load, merge, override and validate a scenario (by name in ``examples/scenarios`` or path).
+    Gains overlays apply first (in order), then the ``--set`` overrides."""
     path = _resolve(case)
     raw = _read(path)
+    for g in gains:
+        apply_gains(raw, g)
     apply_overrides(raw, overrides)
     if plant_overrides:
         raw.setdefault("plant", {}).update(plant_overrides)

@@ -46,6 +46,7 @@ class CampaignSpec:
     overrides: tuple[str, ...] = ()
     timeout_s: float = 120.0
     law_copy: str | None = None  # name of a planted fault (tests): see verification.faults
+    gains: tuple[str, ...] = ()  # gains overlay files, applied before the overrides
 
     def validate(self) -> None:
         if self.plant not in sampling.PLANTS:
@@ -73,7 +74,7 @@ class _Context:
 @lru_cache(maxsize=8)
 def context(spec: CampaignSpec) -> _Context:
     """Scenario, sampling box, nominal system and controller of a spec (built once per process)."""
-    scenario = load_scenario(spec.case, list(spec.overrides))
+    scenario = load_scenario(spec.case, list(spec.overrides), gains=spec.gains)
     box = sampling.SamplingBox.from_scenario(scenario)
     system = system_for(scenario)
     controller = make_controller(spec.controller, scenario, system)

@@ -190,7 +190,7 @@ def _animate_counterexamples(spec, counterexamples) -> None:
 
     ctx = context(spec)
     for c in counterexamples:
-        sc = load_scenario(c["file"], list(spec.overrides))
+        sc = load_scenario(c["file"], list(spec.overrides), gains=spec.gains)
         traj = run_scenario(sc, ctx.controller)
         path = Path(c["file"]).with_suffix(".html")
         write_animation(traj, path, k_c=sc.task.k_c, title=f"counterexample {Path(c['file']).stem}")
@@ -203,7 +203,7 @@ def replay(spec: CampaignSpec, index: int | None = None, scenario_file: str | No
     if scenario_file is not None:
         from toolkit.scenario import load_scenario
 
-        sc = load_scenario(scenario_file, list(spec.overrides))
+        sc = load_scenario(scenario_file, list(spec.overrides), gains=spec.gains)
         d = sc.disturbances[0] if sc.disturbances else None
         base_plant = ctx.scenario.plant.as_dotted()
         plant = {k: v for k, v in sc.plant.as_dotted().items() if v != base_plant[k]}
