@@ -1,0 +1,331 @@
+"""The NMPC comparator (issue 4): its problem against independent computations, both solvers,
+the fallbacks, the compiled-artifact cache, and bad input.
+
+Compilation: the problem's C is compiled at most once (cached on disk by hash, see
+toolkit/codegen.py); every test here shares that one artifact.
+"""
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from toolkit.cli import main
+from toolkit.codegen import compile_cached
+from toolkit.controllers import controller_names, make_controller
+from toolkit.controllers.nmpc import (N_TILT, Fallback, NlpsolSolver, NmpcController, NmpcStatus, build_problem,
+                                      make_nmpc, nmpc_settings)
+from toolkit.errors import QuadloadError
+from toolkit.run import run_scenario, system_for
+from toolkit.scenario import load_scenario
+from toolkit.simulate import ControllerStop, ExitStatus
+from toolkit.state import DESIGN, OBS
+
+
+def _obs(x: np.ndarray) -> np.ndarray:
+    """An observation carrying design state x (the other entries: level quad, nominal cable)."""
+    o = np.zeros(OBS.size)
+    o[OBS.R_b], o[OBS.R_b_dot] = x[DESIGN.R_b], x[DESIGN.R_b_dot]
+    o[OBS.alpha], o[OBS.beta] = x[DESIGN.alpha], x[DESIGN.beta]
+    o[OBS.alpha_dot], o[OBS.beta_dot] = x[DESIGN.alpha_dot], x[DESIGN.beta_dot]
+    o[OBS.L] = 0.9
+    return o
+
+
+@pytest.fixture(scope="module")
+def case1():
+    sc = load_scenario("case1")
+    return sc, system_for(sc)
+
+
+@pytest.fixture(scope="module")
+def problem(case1):
+    sc, system = case1
+    return build_problem(sc, system)
+
+
+# --- the problem's pieces against independent computations -------------------------------------
+
+def test_jacobian_matches_central_differences(problem, rng):
+    pb = problem
+    w = pb.rollout(np.r_[rng.normal(size=3), rng.normal(scale=0.2, size=2), rng.normal(size=3), rng.normal(scale=0.3, size=2)])
+    w += rng.normal(scale=0.05, size=pb.nw)
+    g0, J = pb.qp_data(w, pb.p)
+    J = np.asarray(ca.DM(J).full())
+    eps = 1e-6
+    cols = rng.choice(pb.nw, size=60, replace=False)
+    for c in cols:
+        e = np.zeros(pb.nw)
+        e[c] = eps
+        fd = (np.asarray(pb.qp_data(w + e, pb.p)[0]).ravel() - np.asarray(pb.qp_data(w - e, pb.p)[0]).ravel()) / (2 * eps)
+        assert np.abs(fd - J[:, c]).max() < 1e-6 * max(1.0, np.abs(fd).max())
+
+
+def test_compiled_qp_data_equals_the_mx_function(problem, rng):
+    w = rng.normal(size=problem.nw)
+    g1, J1 = problem.qp_data(w, problem.p)
+    g2, J2 = problem.qp_data_mx(w, problem.p)
+    assert problem.compile_info.compiled
+    assert float(ca.mmax(ca.fabs(g1 - g2))) < 1e-12 and float(ca.mmax(ca.fabs(J1 - J2))) < 1e-12
+
+
+def test_shift_moves_a_linear_plan_by_one_period(problem, rng):
+    """States linear in time come back exactly at t + h_0; inputs are the ones in force then."""
+    pb = problem
+    a, b = rng.normal(size=DESIGN.size), rng.normal(size=DESIGN.size)
+    w = np.zeros(pb.nw)
+    for k in range(pb.N + 1):
+        w[pb.ix[k]] = a + b * pb.tau[k]
+    for k in range(pb.N):
+        w[pb.iu[k]] = [k, 2 * k, 3 * k]
+    X, U = pb.split(pb.shift @ w)
+    for k in range(pb.N):  # the last node is held (no plan beyond the horizon)
+        assert np.allclose(X[k], a + b * (pb.tau[k] + pb.dt), atol=1e-12)
+    t_new = pb.tau[:-1] + pb.dt
+    expected = np.minimum(np.searchsorted(pb.tau, t_new + 1e-12, side="right") - 1, pb.N - 1)
+    assert np.array_equal(U[:, 0], expected)
+
+
+def test_cost_is_the_trapezoid_rule_plus_the_lqr_tail(problem, rng):
+    pb = problem
+    s = pb.settings
+    w = pb.w_ref + rng.normal(scale=0.1, size=pb.nw)
+    X, U = pb.split(w - pb.w_ref)
+    Q, R = np.array(s.Q), np.array(s.R)
+    q = np.array([x @ (Q * x) for x in X])
+    expected = sum(pb.h[k] * (q[k] + q[k + 1]) / 2 + pb.h[k] * U[k] @ (R * U[k]) for k in range(pb.N))
+    expected += X[-1] @ pb.lqr.P @ X[-1]
+    assert pb.cost(w) == pytest.approx(expected, rel=1e-12)
+
+
+# --- what the issue asks to be true -----------------------------------------------------------
+
+def test_first_input_matches_the_lqr_near_hover(case1):
+    """Constraints inactive, same Q, R, terminal P: the NMPC's first F matches the LQR's within 5 %
+    (of the LQR's deviation from hover) for an offset in each state alone (each column of K: a
+    random mix can cancel in K dx and make any small difference look large), on both paths."""
+    _, system = case1
+    lqr = load_scenario("case1").table("lqr")
+    sc = load_scenario("case1", [f"nmpc.Q={','.join(map(str, lqr['Q']))}", f"nmpc.R={','.join(map(str, lqr['R']))}"])
+    lqr_ctl = make_controller("lqr", sc, system)
+    # 5 cm, 2 deg, 5 cm/s, 0.05 rad/s
+    offsets = np.r_[np.full(3, 0.05), np.full(2, math.radians(2)), np.full(3, 0.05), np.full(2, 0.05)]
+    for path in ("reference", "rti"):
+        ctl = make_nmpc(sc, system, path=path)
+        assert np.allclose(ctl.problem.lqr.P, lqr_ctl.design.P)
+        hover = ctl.problem.F_ref
+        for j in range(DESIGN.size):
+            x = ctl.problem.x_ref.copy()
+            x[j] += offsets[j]
+            ctl.reset()
+            F = ctl(0.0, _obs(x))
+            F_lqr = lqr_ctl(0.0, _obs(x))
+            assert ctl.signals()[0] == NmpcStatus.SOLVED
+            assert np.linalg.norm(F - F_lqr) <= 0.05 * np.linalg.norm(F_lqr - hover), (path, DESIGN.labels()[j])
+            # inactive: every node well inside its bounds
+            X, Fp = ctl.plan
+            assert np.all(np.abs(X[1:, DESIGN.R_b]) < ctl.problem.box - 0.1)
+            assert np.all(np.abs(X[1:, DESIGN.alpha:DESIGN.beta + 1]) < ctl.problem.max_swing - 0.1)
+            assert np.all(np.linalg.norm(Fp, axis=1) < ctl.problem.F_max - 1.0)
+
+
+def _check_plan(ctl, system, tol):
+    """Re-check a plan independently: integrate the design model (DOP853) over every interval
+    with the returned inputs, and evaluate every constraint in NumPy."""
+    pb = ctl.problem
+    X, F = ctl.plan
+    p = pb.design_p
+
+    def f(t, x, u):
+        return np.asarray(system.design.f(x, u, p)).ravel()
+
+    defects = [np.abs(solve_ivp(f, (0.0, pb.h[k]), X[k], args=(F[k],), method="DOP853", rtol=1e-12, atol=1e-12).y[:, -1]
+                      - X[k + 1]).max() for k in range(pb.N)]
+    assert max(defects) <= 1e-6
+    assert np.all(np.abs(X[1:, DESIGN.R_b]) <= pb.box + tol)
+    assert np.all(np.abs(X[1:, DESIGN.alpha]) <= pb.max_swing + tol)
+    assert np.all(np.abs(X[1:, DESIGN.beta]) <= pb.max_swing + tol)
+    assert np.all(np.linalg.norm(F, axis=1) <= pb.F_max + tol)
+    tilt = np.arctan2(np.hypot(F[:, 0], F[:, 1]), F[:, 2])
+    assert np.all(tilt <= pb.max_tilt + tol)  # the octagon lies inside the inner loop's cone
+    assert np.all(F[:, 2] >= pb.F_z_min - tol)
+    return max(defects), X, F
+
+
+def test_plans_satisfy_the_constraints_when_checked_independently(case1):
+    """Case 1's first plan (a 5.4 m step: tilt and swing limits bind) and a tight box."""
+    sc, system = case1
+    ctl = make_nmpc(sc, system, path="reference")
+    ctl(0.0, _obs(np.zeros(DESIGN.size)))
+    assert ctl.signals()[0] == NmpcStatus.SOLVED
+    _, X, F = _check_plan(ctl, system, tol=ctl.problem.settings.tol)
+    tilt = np.degrees(np.arctan2(np.hypot(F[:, 0], F[:, 1]), F[:, 2]))
+    assert tilt.max() > 0.9 * sc.inner.max_tilt_deg  # the tilt limit is active: the test can fail
+    # tight: the set point 5 cm inside the box, the quad 20 cm short of it at 2 m/s: box and swing bind
+    tight = load_scenario("case1", ["task.set_point=4,0,0", "task.k_c=4.05,5,2.5"])
+    ctl = make_nmpc(tight, system_for(tight), path="reference")
+    x = np.zeros(DESIGN.size)
+    x[0], x[DESIGN.R_b_dot.start] = 3.8, 2.0
+    ctl(0.0, _obs(x))
+    assert ctl.signals()[0] == NmpcStatus.SOLVED
+    _, X, _ = _check_plan(ctl, system, tol=ctl.problem.settings.tol)
+    assert X[:, 0].max() > 4.05 - 1e-6  # the box is active
+    assert np.abs(X[:, DESIGN.alpha]).max() > math.radians(29)  # and the swing limit nearly
+
+
+def test_reference_sqp_agrees_with_ipopt(problem):
+    """The converged reference (Gauss-Newton SQP on HPIPM) reaches the NLP's optimum: IPOPT on
+    the same NLP from the same state gives the same cost and first input."""
+    pb = problem
+    x = np.r_[0.5, -0.3, 0.2, 0.1, -0.05, 0.5, 0.2, 0.0, 0.2, 0.1]
+    sqp = NmpcController(pb, "reference")
+    sqp(0.0, _obs(x))
+    ip = NlpsolSolver(pb, "ipopt", 1e-10, 500)
+    ip.w[:] = pb.rollout(x)
+    assert ip.iterate(x, 500, 1e-10) is NmpcStatus.SOLVED
+    assert pb.cost(sqp.solver.w) == pytest.approx(pb.cost(ip.w), rel=1e-6)
+    assert np.abs(sqp.solver.w[pb.iu[0]] - ip.w[pb.iu[0]]).max() < 1e-4
+
+
+def test_rti_stays_within_two_percent_of_the_reference_on_case1(case1):
+    """Closed loop on the multibody plant, Case 1's transient (8 s): max_t |p_rti - p_ref| <= 2 %
+    of the step |R_d - R_b(0)|. Every step of both solved (no fallback)."""
+    sc, system = case1
+    sc = load_scenario("case1", ["duration_s=8"])
+    runs = {path: run_scenario(sc, make_nmpc(sc, system, path=path), system) for path in ("rti", "reference")}
+    for traj in runs.values():
+        assert traj.finished
+        steps = slice(0, None, int(sc.rates.plant_hz / sc.rates.position_hz))
+        assert np.all(traj.signals["nmpc_status"][steps] == NmpcStatus.SOLVED)
+        assert traj.signals["nmpc_failures"][-1] == 0
+        assert np.all(traj.signals["nmpc_solve_time"][steps][:-1] > 0)
+    step = np.linalg.norm(np.asarray(sc.task.set_point) - runs["rti"].quad_position[0])
+    gap = np.linalg.norm(runs["rti"].quad_position - runs["reference"].quad_position, axis=1).max()
+    assert gap <= 0.02 * step
+    assert np.abs(runs["rti"].quad_position[-1] - sc.task.set_point).max() < 0.1  # and it got there
+
+
+# --- failures are visible -----------------------------------------------------------------------
+
+def test_infeasible_first_state_stops_with_solver_failed(case1):
+    sc, system = case1
+    ctl = make_nmpc(sc, system)
+    x = np.zeros(DESIGN.size)
+    x[DESIGN.alpha], x[DESIGN.alpha_dot] = math.radians(35), 2.0  # beyond the 30 deg limit, swinging out
+    with pytest.raises(ControllerStop) as stop:
+        ctl(0.0, _obs(x))
+    assert stop.value.status is ExitStatus.SOLVER_FAILED
+    assert "initial state is infeasible" in stop.value.reason and "max_swing_deg" in stop.value.reason
+
+
+def test_failed_steps_fall_back_to_the_plan_then_the_lqr(case1):
+    sc, system = case1
+    ctl = make_nmpc(sc, system)
+    pb = ctl.problem
+    ctl(0.0, _obs(np.zeros(DESIGN.size)))
+    assert ctl.signals()[0] == NmpcStatus.SOLVED
+    planned = ctl.plan[1]
+    bad = np.zeros(DESIGN.size)
+    bad[DESIGN.alpha], bad[DESIGN.alpha_dot] = math.radians(35), 2.0
+    F = ctl(pb.dt, _obs(bad))
+    status, fallback, solve_time, _, failures = ctl.signals()
+    assert (status, fallback, failures) == (NmpcStatus.INFEASIBLE_STATE, Fallback.PLAN, 1) and solve_time > 0
+    assert np.allclose(F, planned[1])  # the input the plan had for t = h_0
+    n = 0
+    while ctl.signals()[1] != Fallback.LQR:
+        F = ctl(pb.dt * (n + 2), _obs(bad))
+        n += 1
+    assert n == round(pb.tau[-1] / pb.dt) - 1  # the plan served every step of its horizon, then the LQR
+    assert np.allclose(F, pb.lqr_force(bad))
+    assert ctl.signals()[4] == n + 1 and ctl.counts["INFEASIBLE_STATE"] == n + 1
+    # back to a feasible state: a fresh converged plan
+    ctl(0.0, _obs(np.zeros(DESIGN.size)))
+    assert ctl.signals()[0] == NmpcStatus.SOLVED and ctl.signals()[1] == Fallback.NONE
+
+
+def test_run_records_the_nmpc_signals(case1, tmp_path):
+    sc, system = case1
+    assert "nmpc" in controller_names()
+    out = tmp_path / "run"
+    assert main(["simulate", "--case", "case1", "--controller", "nmpc", "--out", str(out), "--set", "duration_s=0.5"]) == 0
+    data = np.load(out / "trajectory.npz")
+    for name in ("nmpc_status", "nmpc_fallback", "nmpc_solve_time", "nmpc_iterations", "nmpc_failures"):
+        assert data[name].shape == data["t"].shape
+    assert np.all(data["nmpc_status"] == 0) and data["nmpc_solve_time"].max() > 0
+
+
+# --- the compiled-artifact cache -----------------------------------------------------------------
+
+def test_cache_compiles_once_and_a_missing_compiler_falls_back(tmp_path, capsys):
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("cache_probe", [x], [ca.sin(x) * ca.sumsqr(x)])
+    (f1,), info1 = compile_cached([f], "probe", directory=tmp_path)
+    (f2,), info2 = compile_cached([f], "probe", directory=tmp_path)
+    assert info1.compiled and not info1.cached and info2.cached and info1.library == info2.library
+    assert info1.library.is_file() and not list(tmp_path.glob(".*"))  # no partial files left
+    v = np.array([0.1, -0.4, 2.0])
+    assert np.allclose(np.asarray(f1(v)).ravel(), np.asarray(f(v)).ravel(), atol=1e-15)
+    (f3,), info3 = compile_cached([f], "probe_nocc", compiler="no-such-cc", directory=tmp_path)
+    (f4,), _ = compile_cached([f], "probe_nocc", compiler="no-such-cc", directory=tmp_path)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert not info3.compiled and "not found" in info3.reason
+    assert len(err) == 1 and "warning" in err[0] and "uncompiled" in err[0]  # one line, once
+    assert np.allclose(np.asarray(f4(v)).ravel(), np.asarray(f(v)).ravel())
+
+
+def test_second_build_of_the_problem_uses_the_cache(case1, problem):
+    sc, system = case1
+    again = build_problem(sc, system)
+    assert again.compile_info.cached and again.compile_info.library == problem.compile_info.library
+
+
+# --- bad input: one clear error before anything runs --------------------------------------------
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("nmpc.horizon_s=0", "'nmpc.horizon_s' = 0 is out of range: must be > 0"),
+        ("nmpc.horizon_s=-2", "'nmpc.horizon_s' = -2 is out of range: must be > 0"),
+        ("nmpc.intervals=1", "'nmpc.intervals' = 1 is out of range: must be >= 2"),
+        ("nmpc.intervals=2.5", "'nmpc.intervals' = 2.5 must be a whole number"),
+        ("nmpc.Q=1,1,1,32.8,0,1,1,1,4,4", "'nmpc.Q[4]' = 0 is out of range: must be > 0"),
+        ("nmpc.R=0.25,-1,0.25", "'nmpc.R[1]' = -1 is out of range: must be > 0"),
+        ("nmpc.max_swing_deg=0", "'nmpc.max_swing_deg' = 0 is out of range: must be > 0"),
+        ("nmpc.qp_solver=nosuch", "'nmpc.qp_solver' = 'nosuch' is not available; valid: hpipm, qrqp"),
+        ("nmpc.reference=nosuch", "'nmpc.reference' = 'nosuch' is not available; valid: sqp, ipopt, sqpmethod"),
+        ("nmpc.path=fast", "'nmpc.path' = 'fast' is not available; valid: rti, reference"),
+        ("nmpc.tol=0", "'nmpc.tol' = 0 is out of range: must be > 0"),
+        ("nmpc.compile=1", "'nmpc.compile' = 1 must be true or false"),
+        ("nmpc.box_margin_m=0.6", "the NMPC's box excludes the set point: |task.set_point[2]| = 2 m must be < task.k_c[2] - nmpc.box_margin_m = 1.9 m"),
+        ("nmpc.max_thrust_fraction=0.4", "the NMPC's thrust limit excludes hover at the set point"),
+        ("inner_loop.min_vertical_force=8", "inner_loop.min_vertical_force = 8 N must be < (M + m) g"),
+    ],
+)
+def test_bad_nmpc_input_is_one_clear_error(override, message, case1):
+    sc, system = case1
+    with pytest.raises(QuadloadError) as err:
+        make_controller("nmpc", load_scenario("case1", [override]), system)
+    assert message in str(err.value)
+
+
+def test_infeasible_initial_state_is_an_error_before_running(case1):
+    _, system = case1
+    with pytest.raises(QuadloadError) as err:
+        make_controller("nmpc", load_scenario("case2", ["nmpc.max_swing_deg=20"]), system)
+    assert "infeasible initial state" in str(err.value) and "initial.swing[0]" in str(err.value)
+
+
+def test_bad_nmpc_input_on_the_command_line(tmp_path, capsys):
+    out = tmp_path / "never"
+    code = main(["simulate", "--case", "case1", "--controller", "nmpc", "--out", str(out), "--set", "nmpc.qp_solver=osqpp"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "nmpc.qp_solver" in err[0] and "valid: hpipm, qrqp" in err[0]
+    assert not out.exists()
+
+
+def test_settings_reads_every_key():
+    s = nmpc_settings(load_scenario("case1"))
+    assert s.intervals >= 40 and s.horizon_s >= 2.0  # the issue's minimum
+    assert N_TILT == 8
