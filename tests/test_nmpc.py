@@ -227,22 +227,30 @@ def test_failed_steps_fall_back_to_the_plan_then_the_lqr(case1):
     ctl(0.0, _obs(np.zeros(DESIGN.size)))
     assert ctl.signals()[0] == NmpcStatus.SOLVED
     planned = ctl.plan[1]
+    # inside the limits but swinging out too fast to stay there: no feasible QP
+    doomed = np.zeros(DESIGN.size)
+    doomed[DESIGN.alpha], doomed[DESIGN.alpha_dot] = math.radians(29.9), 3.0
+    assert pb.state_violation(doomed) is None
+    F = ctl(pb.dt, _obs(doomed))
+    status, fallback, solve_time, _, failures = ctl.signals()
+    assert (status, fallback, failures) == (NmpcStatus.QP_FAILED, Fallback.PLAN, 1) and solve_time > 0
+    assert np.allclose(F, planned[1])  # the input the plan had for t = h_0
+    n = 1
+    while ctl.signals()[1] == Fallback.PLAN:
+        F = ctl(pb.dt * (n + 1), _obs(doomed))
+        n += 1
+    assert n - 1 == round(pb.settings.plan_hold_s / pb.dt)  # the plan was replayed for plan_hold_s
+    assert ctl.signals()[1] == Fallback.LQR and np.allclose(F, pb.lqr_force(doomed))
+    assert ctl.signals()[4] == n and ctl.counts["QP_FAILED"] == n
+    # back to a feasible state: a fresh plan (restarted from an LQR rollout)
+    ctl(0.0, _obs(np.zeros(DESIGN.size)))
+    assert ctl.signals()[0] == NmpcStatus.SOLVED and ctl.signals()[1] == Fallback.NONE
+    # a state outside the constraint set: no plan starts there, straight to the LQR
     bad = np.zeros(DESIGN.size)
     bad[DESIGN.alpha], bad[DESIGN.alpha_dot] = math.radians(35), 2.0
     F = ctl(pb.dt, _obs(bad))
-    status, fallback, solve_time, _, failures = ctl.signals()
-    assert (status, fallback, failures) == (NmpcStatus.INFEASIBLE_STATE, Fallback.PLAN, 1) and solve_time > 0
-    assert np.allclose(F, planned[1])  # the input the plan had for t = h_0
-    n = 0
-    while ctl.signals()[1] != Fallback.LQR:
-        F = ctl(pb.dt * (n + 2), _obs(bad))
-        n += 1
-    assert n == round(pb.tau[-1] / pb.dt) - 1  # the plan served every step of its horizon, then the LQR
+    assert ctl.signals()[0] == NmpcStatus.INFEASIBLE_STATE and ctl.signals()[1] == Fallback.LQR
     assert np.allclose(F, pb.lqr_force(bad))
-    assert ctl.signals()[4] == n + 1 and ctl.counts["INFEASIBLE_STATE"] == n + 1
-    # back to a feasible state: a fresh converged plan
-    ctl(0.0, _obs(np.zeros(DESIGN.size)))
-    assert ctl.signals()[0] == NmpcStatus.SOLVED and ctl.signals()[1] == Fallback.NONE
 
 
 def test_run_records_the_nmpc_signals(case1, tmp_path):

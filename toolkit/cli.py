@@ -95,6 +95,10 @@ def cmd_demo(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.what == "nmpc":
+        from toolkit.bench_nmpc import main as bench_nmpc_main
+
+        return bench_nmpc_main(args)
     from toolkit.bench import main as bench_main
 
     return bench_main(args)
@@ -121,10 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("cases", help="list the scenarios")
     p.set_defaults(func=lambda a: print("\n".join(__import__("toolkit.scenario", fromlist=["x"]).available_cases())) or 0)
 
-    p = sub.add_parser("bench", help="benchmarks (plant)")
-    p.add_argument("what", nargs="?", default="plant", choices=["plant"])
+    p = sub.add_parser("bench", help="benchmarks (plant, nmpc)")
+    p.add_argument("what", nargs="?", default="plant", choices=["plant", "nmpc"])
     p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
-    p.add_argument("--seconds", type=float, default=30.0, help="simulated time per measurement [s]")
+    p.add_argument("--seconds", type=float, default=30.0, help="simulated time per measurement [s] (nmpc: the Case 1 run)")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -30,7 +30,7 @@ with the measurement)
 - ``rti`` (real-time path): one Gauss-Newton SQP iteration per control step (real-time iteration,
   Diehl 2005): linearise the constraints at the warm start, solve one convex QP with the constant
   cost Hessian, take the full step. QP: HPIPM (Riccati-based interior point, exploits the OCP
-  stages) or qrqp. The first step, and any step after the plan ran out, iterate to convergence.
+  stages) or qrqp. Only the first step (before the loop runs) iterates to convergence.
 - ``reference`` (converged): the same SQP iterated until the KKT residuals are below ``tol``
   (primal: constraint violation; dual: |grad f + J^T lam_g + lam_x|_inf), or, with
   ``reference = "ipopt"`` / ``"sqpmethod"``, CasADi's nlpsol on the same NLP (slow; a cross-check).
@@ -39,8 +39,9 @@ SX Function (small C: the fully expanded SX problem is not generated), compiled 
 cached by hash (toolkit.codegen: $QUADLOAD_CACHE, else <repo>/.cache/quadload).
 
 Failures are visible: a solve that fails or does not converge is not used; the controller applies
-the previous plan shifted to now (while it lasts, one horizon), then the LQR, and records per
-control step the signals ``nmpc_status`` (:class:`NmpcStatus`), ``nmpc_fallback``
+the previous plan shifted to now (open loop, for at most ``plan_hold_s``, and not when the measured
+state is outside the constraint set: no plan starts there), then the LQR with the same Q, R, and
+the next solve restarts from an LQR rollout. It records per control step the signals ``nmpc_status`` (:class:`NmpcStatus`), ``nmpc_fallback``
 (:class:`Fallback`), ``nmpc_solve_time`` [s], ``nmpc_iterations`` (SQP iterations) and
 ``nmpc_failures`` (running count of steps whose status was not SOLVED). A failure at the first
 step (no plan from the initial state) stops the run with ExitStatus.SOLVER_FAILED.
@@ -52,6 +53,7 @@ import enum
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -70,7 +72,7 @@ STAGE = Layout("nmpc_stage_vars", [("x", DESIGN.size), ("F", 3)])  # one stage's
 ROWS = Layout("nmpc_stage_rows", [("gap", DESIGN.size), ("thrust", 1), ("tilt", N_TILT)])  # one stage's constraints
 
 NMPC_KEYS = ("path", "horizon_s", "intervals", "rk4_steps", "Q", "R", "max_swing_deg", "max_thrust_fraction",
-             "box_margin_m", "qp_solver", "reference", "tol", "max_iter", "compile")
+             "box_margin_m", "plan_hold_s", "qp_solver", "reference", "tol", "max_iter", "compile")
 PATHS = ("rti", "reference")
 QP_SOLVERS = ("hpipm", "qrqp")  # tested here; osqp and daqp were unusable in the prototype (issue 4)
 NLPSOLS = ("ipopt", "sqpmethod")  # CasADi NLP solvers the reference may use instead of its own SQP
@@ -115,6 +117,7 @@ class NmpcSettings:
     max_swing_deg: float
     max_thrust_fraction: float
     box_margin_m: float
+    plan_hold_s: float
     qp_solver: str
     reference: str
     tol: float
@@ -170,6 +173,7 @@ def nmpc_settings(scenario) -> NmpcSettings:
         max_swing_deg=_number(t, "max_swing_deg", 0.0, 89.0),
         max_thrust_fraction=_number(t, "max_thrust_fraction", 0.0, 1.0),
         box_margin_m=_number(t, "box_margin_m", 0.0, 10.0, low_open=False),
+        plan_hold_s=_number(t, "plan_hold_s", 0.0, horizon, low_open=False),
         qp_solver=_choice(t, "qp_solver", QP_SOLVERS, ca.has_conic),
         reference=_choice(t, "reference", ("sqp",) + NLPSOLS, lambda s: s == "sqp" or ca.has_nlpsol(s)),
         tol=_number(t, "tol", 0.0, 1e-3),
@@ -244,7 +248,7 @@ class NmpcProblem:
     """
 
     def __init__(self, settings: NmpcSettings, design: DesignModel, params, set_point, k_c, inner, dt: float,
-                 compiler: str | None = None):
+                 compiler: str | None = None, cache: Path | None = None):
         s = self.settings = settings
         N = self.N = s.intervals
         nx, ns = DESIGN.size, STAGE.size
@@ -277,7 +281,7 @@ class NmpcProblem:
         name = f"nmpc_qp_data_N{N}_rk{s.rk4_steps}"
         self.qp_data_mx = qp_data_function(self.stage, N, name)
         if s.compile:
-            (self.qp_data,), self.compile_info = compile_cached([self.qp_data_mx], name, compiler=compiler)
+            (self.qp_data,), self.compile_info = compile_cached([self.qp_data_mx], name, compiler=compiler, directory=cache)
         else:
             t0 = time.perf_counter()
             self.qp_data = self.qp_data_mx.expand()
@@ -614,13 +618,12 @@ class NmpcController:
     def solve(self, x: np.ndarray) -> tuple[NmpcStatus, np.ndarray]:
         """One control step's solve from design state x: (status, F). Updates the warm start."""
         pb, s, solver = self.problem, self.problem.settings, self.solver
-        first = not self._have_plan
-        if first:
-            solver.w[:] = pb.rollout(x)
-        else:
+        if self._have_plan:
             solver.w[:] = pb.shift @ solver.w
+        else:  # the first step, or after the LQR took over: restart from an LQR rollout
+            solver.w[:] = pb.rollout(x)
         self._last_warm[:] = solver.w
-        if self.path == "reference" or first:
+        if self.path == "reference" or not self._started:
             status = solver.iterate(x, s.max_iter, s.tol)
         else:
             status = solver.iterate(x, 1, None)
@@ -647,7 +650,10 @@ class NmpcController:
             self._plan_age += pb.dt
             # the failed iterate is discarded; the shifted plan stays the warm start
             self.solver.w[:] = self._last_warm
-            if self._have_plan and self._plan_age < pb.tau[-1] - pb.dt:
+            # the last plan, open loop, only briefly and only while its premise holds: a state
+            # outside the constraint set is not on any plan, so the LQR (feedback) takes over
+            if (self._have_plan and status is not NmpcStatus.INFEASIBLE_STATE
+                    and self._plan_age < min(pb.settings.plan_hold_s, pb.tau[-1] - pb.dt) + 1e-12):
                 fallback, F = Fallback.PLAN, self._last_warm[pb.iu[0]].copy()
             else:
                 self._have_plan = False
@@ -694,10 +700,13 @@ def check_feasible_setup(problem: NmpcProblem, scenario, params) -> None:
                 f"exceeds nmpc.max_swing_deg = {s.max_swing_deg:g} deg")
 
 
-def build_problem(scenario, system, settings: NmpcSettings | None = None, compiler: str | None = None) -> NmpcProblem:
+def build_problem(scenario, system, settings: NmpcSettings | None = None, compiler: str | None = None,
+                  cache: Path | None = None) -> NmpcProblem:
+    """The scenario's OCP (``compiler``, ``cache``: see toolkit.codegen; default $QUADLOAD_CACHE or
+    <repo>/.cache/quadload), checked against the set point and initial state."""
     settings = settings or nmpc_settings(scenario)
     pb = NmpcProblem(settings, system.design, system.params, scenario.task.set_point, scenario.task.k_c,
-                     scenario.inner, 1.0 / scenario.rates.position_hz, compiler=compiler)
+                     scenario.inner, 1.0 / scenario.rates.position_hz, compiler=compiler, cache=cache)
     check_feasible_setup(pb, scenario, system.params)
     return pb
 
