@@ -5,6 +5,7 @@ Compilation: the problem's C is compiled at most once (cached on disk by hash, s
 toolkit/codegen.py); every test here shares that one artifact.
 """
 
+import json
 import math
 
 import casadi as ca
@@ -22,6 +23,11 @@ from toolkit.run import run_scenario, system_for
 from toolkit.scenario import load_scenario
 from toolkit.simulate import ControllerStop, ExitStatus
 from toolkit.state import DESIGN, OBS
+
+
+def _sig(ctl) -> dict:
+    """The controller's signals by name."""
+    return dict(zip(ctl.signal_names, ctl.signals()))
 
 
 def _obs(x: np.ndarray) -> np.ndarray:
@@ -122,7 +128,7 @@ def test_first_input_matches_the_lqr_near_hover(case1):
             ctl.reset()
             F = ctl(0.0, _obs(x))
             F_lqr = lqr_ctl(0.0, _obs(x))
-            assert ctl.signals()[0] == NmpcStatus.SOLVED
+            assert _sig(ctl)["nmpc_status"] == NmpcStatus.SOLVED
             assert np.linalg.norm(F - F_lqr) <= 0.05 * np.linalg.norm(F_lqr - hover), (path, DESIGN.labels()[j])
             # inactive: every node well inside its bounds
             X, Fp = ctl.plan
@@ -159,7 +165,7 @@ def test_plans_satisfy_the_constraints_when_checked_independently(case1):
     sc, system = case1
     ctl = make_nmpc(sc, system, path="reference")
     ctl(0.0, _obs(np.zeros(DESIGN.size)))
-    assert ctl.signals()[0] == NmpcStatus.SOLVED
+    assert _sig(ctl)["nmpc_status"] == NmpcStatus.SOLVED
     _, X, F = _check_plan(ctl, system, tol=ctl.problem.settings.tol)
     tilt = np.degrees(np.arctan2(np.hypot(F[:, 0], F[:, 1]), F[:, 2]))
     assert tilt.max() > 0.9 * sc.inner.max_tilt_deg  # the tilt limit is active: the test can fail
@@ -169,7 +175,7 @@ def test_plans_satisfy_the_constraints_when_checked_independently(case1):
     x = np.zeros(DESIGN.size)
     x[0], x[DESIGN.R_b_dot.start] = 3.8, 2.0
     ctl(0.0, _obs(x))
-    assert ctl.signals()[0] == NmpcStatus.SOLVED
+    assert _sig(ctl)["nmpc_status"] == NmpcStatus.SOLVED
     _, X, _ = _check_plan(ctl, system, tol=ctl.problem.settings.tol)
     assert X[:, 0].max() > 4.05 - 1e-6  # the box is active
     assert np.abs(X[:, DESIGN.alpha]).max() > math.radians(29)  # and the swing limit nearly
@@ -187,6 +193,18 @@ def test_reference_sqp_agrees_with_ipopt(problem):
     assert ip.iterate(x, 500, 1e-10) is NmpcStatus.SOLVED
     assert pb.cost(sqp.solver.w) == pytest.approx(pb.cost(ip.w), rel=1e-6)
     assert np.abs(sqp.solver.w[pb.iu[0]] - ip.w[pb.iu[0]]).max() < 1e-4
+
+
+@pytest.mark.parametrize("nlpsol", ["ipopt", "sqpmethod"])
+def test_reference_through_casadi_nlpsol_runs_the_loop(nlpsol, case1):
+    """reference = "ipopt" / "sqpmethod": CasADi's own NLP solvers in the loop (a few steps: slow)."""
+    _, system = case1
+    sc = load_scenario("case1", ["duration_s=0.015", "nmpc.path=reference", f"nmpc.reference={nlpsol}"])
+    traj = run_scenario(sc, "nmpc", system)
+    steps = traj.signals["nmpc_status"][:-1:5]
+    assert traj.finished and steps.size == 3 and np.all(steps == NmpcStatus.SOLVED)
+    ours = make_nmpc(load_scenario("case1", ["nmpc.path=reference"]), system)
+    assert np.allclose(ours(0.0, traj.obs[0]), traj.force_command[0], atol=1e-5)
 
 
 def test_rti_stays_within_two_percent_of_the_reference_on_case1(case1):
@@ -225,31 +243,34 @@ def test_failed_steps_fall_back_to_the_plan_then_the_lqr(case1):
     ctl = make_nmpc(sc, system)
     pb = ctl.problem
     ctl(0.0, _obs(np.zeros(DESIGN.size)))
-    assert ctl.signals()[0] == NmpcStatus.SOLVED
+    assert _sig(ctl)["nmpc_status"] == NmpcStatus.SOLVED
     planned = ctl.plan[1]
     # inside the limits but swinging out too fast to stay there: no feasible QP
     doomed = np.zeros(DESIGN.size)
     doomed[DESIGN.alpha], doomed[DESIGN.alpha_dot] = math.radians(29.9), 3.0
     assert pb.state_violation(doomed) is None
     F = ctl(pb.dt, _obs(doomed))
-    status, fallback, solve_time, _, failures = ctl.signals()
-    assert (status, fallback, failures) == (NmpcStatus.QP_FAILED, Fallback.PLAN, 1) and solve_time > 0
+    sig = _sig(ctl)
+    assert (sig["nmpc_status"], sig["nmpc_fallback"], sig["nmpc_failures"]) == (NmpcStatus.QP_FAILED, Fallback.PLAN, 1)
+    assert sig["nmpc_solve_time"] > 0
     assert np.allclose(F, planned[1])  # the input the plan had for t = h_0
     n = 1
-    while ctl.signals()[1] == Fallback.PLAN:
+    while _sig(ctl)["nmpc_fallback"] == Fallback.PLAN:
         F = ctl(pb.dt * (n + 1), _obs(doomed))
         n += 1
     assert n - 1 == round(pb.settings.plan_hold_s / pb.dt)  # the plan was replayed for plan_hold_s
-    assert ctl.signals()[1] == Fallback.LQR and np.allclose(F, pb.lqr_force(doomed))
-    assert ctl.signals()[4] == n and ctl.counts["QP_FAILED"] == n
+    assert _sig(ctl)["nmpc_fallback"] == Fallback.LQR and np.allclose(F, pb.lqr_force(doomed))
+    sig = _sig(ctl)
+    assert sig["nmpc_failures"] == n and ctl.counts["QP_FAILED"] == n
+    assert (sig["nmpc_plan_fallbacks"], sig["nmpc_lqr_fallbacks"]) == (n - 1, 1)
     # back to a feasible state: a fresh plan (restarted from an LQR rollout)
     ctl(0.0, _obs(np.zeros(DESIGN.size)))
-    assert ctl.signals()[0] == NmpcStatus.SOLVED and ctl.signals()[1] == Fallback.NONE
+    assert _sig(ctl)["nmpc_status"] == NmpcStatus.SOLVED and _sig(ctl)["nmpc_fallback"] == Fallback.NONE
     # a state outside the constraint set: no plan starts there, straight to the LQR
     bad = np.zeros(DESIGN.size)
     bad[DESIGN.alpha], bad[DESIGN.alpha_dot] = math.radians(35), 2.0
     F = ctl(pb.dt, _obs(bad))
-    assert ctl.signals()[0] == NmpcStatus.INFEASIBLE_STATE and ctl.signals()[1] == Fallback.LQR
+    assert _sig(ctl)["nmpc_status"] == NmpcStatus.INFEASIBLE_STATE and _sig(ctl)["nmpc_fallback"] == Fallback.LQR
     assert np.allclose(F, pb.lqr_force(bad))
 
 
@@ -259,9 +280,12 @@ def test_run_records_the_nmpc_signals(case1, tmp_path):
     out = tmp_path / "run"
     assert main(["simulate", "--case", "case1", "--controller", "nmpc", "--out", str(out), "--set", "duration_s=0.5"]) == 0
     data = np.load(out / "trajectory.npz")
-    for name in ("nmpc_status", "nmpc_fallback", "nmpc_solve_time", "nmpc_iterations", "nmpc_failures"):
+    for name in ("nmpc_status", "nmpc_fallback", "nmpc_solve_time", "nmpc_iterations", "nmpc_failures",
+                 "nmpc_plan_fallbacks", "nmpc_lqr_fallbacks"):
         assert data[name].shape == data["t"].shape
     assert np.all(data["nmpc_status"] == 0) and data["nmpc_solve_time"].max() > 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["nmpc"] == {"failed_steps": 0, "plan_fallbacks": 0, "lqr_fallbacks": 0}
 
 
 # --- the compiled-artifact cache -----------------------------------------------------------------

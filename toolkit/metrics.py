@@ -33,6 +33,7 @@ DEFINITIONS = {
     "ise_m2s": "integral of (R_b,i - R_d,i)^2 dt",
     "control_effort_N2s": "integral of |F - (M+m) g e3|^2 dt",
     "min_barrier_margin": "min over t, i of k_c,i - |R_b,i| [m]",
+    "nmpc": "NMPC runs: control steps whose solve failed, and how many each fallback served (last plan, LQR)",
 }
 
 
@@ -144,6 +145,10 @@ def compute(traj: Trajectory, k_c, hover_force: float) -> dict[str, object]:
         "final_position": traj.quad_position[-1].tolist(),
         "definitions": DEFINITIONS,
     }
+    if "nmpc_failures" in traj.signals:
+        out["nmpc"] = {"failed_steps": int(traj.signals["nmpc_failures"][-1]),
+                       "plan_fallbacks": int(traj.signals["nmpc_plan_fallbacks"][-1]),
+                       "lqr_fallbacks": int(traj.signals["nmpc_lqr_fallbacks"][-1])}
     if "L_hat" in traj.signals:
         out["L_hat_final_m"] = float(traj.signals["L_hat"][-1])
         out["cable_length_final_m"] = float(traj.cable_length[-1])

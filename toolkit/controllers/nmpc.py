@@ -41,10 +41,14 @@ cached by hash (toolkit.codegen: $QUADLOAD_CACHE, else <repo>/.cache/quadload).
 Failures are visible: a solve that fails or does not converge is not used; the controller applies
 the previous plan shifted to now (open loop, for at most ``plan_hold_s``, and not when the measured
 state is outside the constraint set: no plan starts there), then the LQR with the same Q, R, and
-the next solve restarts from an LQR rollout. It records per control step the signals ``nmpc_status`` (:class:`NmpcStatus`), ``nmpc_fallback``
-(:class:`Fallback`), ``nmpc_solve_time`` [s], ``nmpc_iterations`` (SQP iterations) and
-``nmpc_failures`` (running count of steps whose status was not SOLVED). A failure at the first
-step (no plan from the initial state) stops the run with ExitStatus.SOLVER_FAILED.
+the next solve restarts from an LQR rollout. It records per control step the signals
+``nmpc_status`` (:class:`NmpcStatus`: 0 solved, 1 not converged, 2 QP failed, 3 infeasible state),
+``nmpc_fallback`` (:class:`Fallback`: 0 none, 1 last plan, 2 LQR), ``nmpc_solve_time`` [s, wall
+clock of the solve], ``nmpc_iterations`` (SQP iterations), ``nmpc_failures`` (running count of
+steps whose status was not SOLVED), ``nmpc_plan_fallbacks`` and ``nmpc_lqr_fallbacks`` (running
+counts of the steps each fallback served). A failure at the first step (no plan from the initial state)
+stops the run with ExitStatus.SOLVER_FAILED; a scenario whose initial state or set point the
+constraints exclude is a QuadloadError before anything runs.
 """
 
 from __future__ import annotations
@@ -77,7 +81,8 @@ PATHS = ("rti", "reference")
 QP_SOLVERS = ("hpipm", "qrqp")  # tested here; osqp and daqp were unusable in the prototype (issue 4)
 NLPSOLS = ("ipopt", "sqpmethod")  # CasADi NLP solvers the reference may use instead of its own SQP
 
-SIGNALS = ("nmpc_status", "nmpc_fallback", "nmpc_solve_time", "nmpc_iterations", "nmpc_failures")
+SIGNALS = ("nmpc_status", "nmpc_fallback", "nmpc_solve_time", "nmpc_iterations", "nmpc_failures",
+           "nmpc_plan_fallbacks", "nmpc_lqr_fallbacks")
 
 
 class NmpcStatus(enum.IntEnum):
@@ -661,7 +666,8 @@ class NmpcController:
         self._started = True
         self.counts[status.name] += 1
         self.fallbacks[fallback.name] += 1
-        self._sig[:] = (int(status), int(fallback), solve_time, self.solver.iterations, self.failures)
+        self._sig[:] = (int(status), int(fallback), solve_time, self.solver.iterations, self.failures,
+                        self.fallbacks["PLAN"], self.fallbacks["LQR"])
         return F
 
     def signals(self) -> np.ndarray:
