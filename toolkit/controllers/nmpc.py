@@ -72,6 +72,7 @@ from toolkit.simulate import ControllerStop, ExitStatus
 from toolkit.state import DESIGN, DESIGN_PARAMS, OBS, Layout
 
 N_TILT = 8  # facets of the tilt pyramid
+F_Z = 2  # F = (F_x, F_y, F_z) [N, world frame]: index of the vertical component
 STAGE = Layout("nmpc_stage_vars", [("x", DESIGN.size), ("F", 3)])  # one stage's decision variables
 ROWS = Layout("nmpc_stage_rows", [("gap", DESIGN.size), ("thrust", 1), ("tilt", N_TILT)])  # one stage's constraints
 
@@ -327,7 +328,7 @@ class NmpcProblem:
             for f in (DESIGN.alpha, DESIGN.beta):
                 lbx[self.ix[k][f]], ubx[self.ix[k][f]] = -self.max_swing, self.max_swing
         for k in range(N):
-            lbx[self.iu[k][2]] = self.F_z_min
+            lbx[self.iu[k][F_Z]] = self.F_z_min
         self.lbx, self.ubx = lbx, ubx
         lbg, ubg = np.zeros(self.ng), np.zeros(self.ng)
         for k in range(N):
