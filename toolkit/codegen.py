@@ -121,6 +121,7 @@ def _build(src: str, lib: Path, compiler: str) -> str | None:
             if run.returncode != 0:
                 first = (run.stderr.strip().splitlines() or ["no message"])[0]
                 return f"'{compiler}' failed: {first}"
+            os.chmod(partial, 0o755)  # mkstemp's 0600 would hide a shared cache from other users
             os.replace(partial, lib)
         finally:
             Path(partial).unlink(missing_ok=True)
