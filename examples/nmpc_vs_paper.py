@@ -8,6 +8,10 @@ disturbances) and prints, per run: exit status, barrier margin min_t min_i (k_c,
 effort integral |F - (M+m) g e3|^2 dt [N^2 s], and the position controller's compute time per
 control step (median and p95 [ms], wall clock of the call, logged by the simulator), plus the
 NMPC's failed steps and fallbacks. ``tight`` is Case 1's step with k_c 0.1 m beyond the goal.
+A push near the wall (Case 3's payload pulse with the tight box) shows what hard constraints do
+when an unmodelled disturbance leaves no feasible plan:
+
+    python examples/nmpc_vs_paper.py --cases case3 --set task.k_c=4.1,3.1,2.1
 """
 
 from __future__ import annotations

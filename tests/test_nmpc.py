@@ -208,10 +208,9 @@ def test_reference_through_casadi_nlpsol_runs_the_loop(nlpsol, case1):
 
 
 def test_rti_stays_within_two_percent_of_the_reference_on_case1(case1):
-    """Closed loop on the multibody plant, Case 1's transient (8 s): max_t |p_rti - p_ref| <= 2 %
+    """Closed loop on the multibody plant, the whole of Case 1 (30 s): max_t |p_rti - p_ref| <= 2 %
     of the step |R_d - R_b(0)|. Every step of both solved (no fallback)."""
     sc, system = case1
-    sc = load_scenario("case1", ["duration_s=8"])
     runs = {path: run_scenario(sc, make_nmpc(sc, system, path=path), system) for path in ("rti", "reference")}
     for traj in runs.values():
         assert traj.finished
