@@ -257,6 +257,10 @@ def _view_load(args):
 
 
 def cmd_bench(args) -> int:
+    if args.what == "nmpc":
+        from toolkit.bench_nmpc import main as bench_nmpc_main
+
+        return bench_nmpc_main(args)
     from toolkit.bench import main as bench_main
 
     return bench_main(args)
@@ -330,10 +334,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("cases", help="list the scenarios")
     p.set_defaults(func=lambda a: print("\n".join(__import__("toolkit.scenario", fromlist=["x"]).available_cases())) or 0)
 
-    p = sub.add_parser("bench", help="benchmarks (plant)")
-    p.add_argument("what", nargs="?", default="plant", choices=["plant", "verify"])
+    p = sub.add_parser("bench", help="benchmarks (plant, verify, nmpc)")
+    p.add_argument("what", nargs="?", default="plant", choices=["plant", "verify", "nmpc"])
     p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
-    p.add_argument("--seconds", type=float, default=30.0, help="simulated time per measurement [s]")
+    p.add_argument("--seconds", type=float, default=30.0, help="simulated time per measurement [s] (nmpc: the Case 1 run)")
     p.set_defaults(func=cmd_bench)
     return parser
 
