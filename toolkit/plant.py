@@ -19,12 +19,17 @@ Integration over one step h: the rotor lag is solved exactly (it is linear), so 
 wrench is known at the RK4 stage times t, t + h/2, t + h; the mechanics use classical RK4 with
 the disturbance held over the step. The CasADi twin (:func:`build_twin_plant`) implements the
 same scheme, so the two paths agree to rounding.
+
+Runtime plant parameters: with ``runtime_params=True`` the twin's Functions (and
+:class:`Rk4Glue`) take the masses, the cable's rest length, stiffness and damping and the rotor
+time constant (:data:`RUNTIME_PLANT`) as a trailing input ``plant_p`` instead of compiling in
+the numbers, so one generated (and compiled) Function serves every perturbation of them.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import casadi as ca
 import numpy as np
@@ -33,8 +38,40 @@ from scipy.integrate import solve_ivp
 
 from toolkit.model import N_ROTORS, QuadPayloadModel
 from toolkit.params import PlantParams
-from toolkit.state import OBS
+from toolkit.state import OBS, Layout
 from toolkit.twin import build_twin
+
+# Plant parameters the runtime variant of the twin takes as an input vector (SI units), in
+# PlantParams field names: M [kg], m [kg], L0 [m], k_s [N/m], c_s [N s/m], tau_m [s].
+RUNTIME_PLANT = Layout(
+    "runtime_plant_params",
+    [("quad_mass", 1), ("payload_mass", 1), ("cable_rest_length", 1), ("cable_stiffness", 1),
+     ("cable_damping", 1), ("rotor_time_constant", 1)],
+)
+
+
+def runtime_plant_vector(params: PlantParams) -> np.ndarray:
+    """The :data:`RUNTIME_PLANT` vector of ``params``."""
+    return RUNTIME_PLANT.pack(**{name: getattr(params, name) for name in RUNTIME_PLANT.fields})
+
+
+class RuntimeParams:
+    """``params`` with the :data:`RUNTIME_PLANT` fields replaced by entries of the CasADi symbol
+    ``sym``; the other fields keep their numbers. Derived values (``total_mass``, ...) are not
+    offered: they would silently mix the two."""
+
+    def __init__(self, params: PlantParams, sym: ca.SX):
+        self._params, self.sym = params, sym
+        self._fields = {f.name for f in fields(params)}
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        if name in RUNTIME_PLANT.fields:
+            return self.sym[RUNTIME_PLANT[name]]
+        if name in self._fields:
+            return getattr(self._params, name)
+        raise AttributeError(f"RuntimeParams offers the PlantParams fields only, not {name!r}")
 
 
 def mixer_matrix(params: PlantParams) -> np.ndarray:
@@ -72,17 +109,27 @@ class Rk4Glue:
     with the rotor thrusts solved exactly, f(t) = f_cmd + (f0 - f_cmd) exp(-t / tau_m), so the rotor
     wrench (body frame, Pinocchio order: force, torque) is exact at t, t + h/2, t + h. Stage k
     returns (q_k, v_k, tau_k, w_k): tau_k holds the cable force -T(l_k, l_dot_k) on the cable joint.
+
+    With ``runtime_params=True`` every Function takes a trailing input ``plant_p``
+    (:data:`RUNTIME_PLANT`) for the cable and rotor parameters.
     """
 
-    def __init__(self, params: PlantParams, layout, dt: float):
+    def __init__(self, params: PlantParams, layout, dt: float, runtime_params: bool = False):
         nq, nv = layout.nq, layout.nv
-        self.nq, self.nv = nq, nv
+        self.nq, self.nv, self.runtime_params = nq, nv, runtime_params
         y = ca.SX.sym("y", layout.state.size)
         cmd = ca.SX.sym("rotor_cmd", N_ROTORS)
         a = [ca.SX.sym(f"a{i}", nv) for i in range(1, 5)]
         q, v, f0 = y[:nq], y[nq:nq + nv], y[layout.state.rotor]
-        h, tm = dt, params.rotor_time_constant
+        extra, extra_names = [], []
         mix = ca.DM(mixer_matrix(params))
+        if runtime_params:
+            pp = ca.SX.sym("plant_p", RUNTIME_PLANT.size)
+            params = RuntimeParams(params, pp)
+            extra, extra_names, exp = [pp], ["plant_p"], ca.exp
+        else:
+            exp = math.exp
+        h, tm = dt, params.rotor_time_constant
 
         def tau_of(qs, vs):
             tau = ca.SX.zeros(nv)
@@ -93,8 +140,8 @@ class Rk4Glue:
             u = mix @ thrusts
             return ca.vertcat(0, 0, u[0], u[1:])
 
-        f_half = cmd + (f0 - cmd) * math.exp(-0.5 * h / tm)
-        f_end = cmd + (f0 - cmd) * math.exp(-h / tm)
+        f_half = cmd + (f0 - cmd) * exp(-0.5 * h / tm)
+        f_end = cmd + (f0 - cmd) * exp(-h / tm)
         stages = [
             (q, v, f0),
             (q + (0.5 * h) * v, v + (0.5 * h) * a[0], f_half),
@@ -102,8 +149,8 @@ class Rk4Glue:
             (q + h * v + (h * h / 2) * a[1], v + h * a[2], f_end),
         ]
         self.stages = [
-            ca.Function(f"rk4_stage{k + 1}", [y, cmd] + a[:k], [qs, vs, tau_of(qs, vs), wrench(fs)],
-                        ["y", "rotor_cmd"] + [f"a{i}" for i in range(1, k + 1)], ["q", "v", "tau", "wrench"])
+            ca.Function(f"rk4_stage{k + 1}", [y, cmd] + a[:k] + extra, [qs, vs, tau_of(qs, vs), wrench(fs)],
+                        ["y", "rotor_cmd"] + [f"a{i}" for i in range(1, k + 1)] + extra_names, ["q", "v", "tau", "wrench"])
             for k, (qs, vs, fs) in enumerate(stages)
         ]
         y_next = ca.vertcat(
@@ -111,7 +158,8 @@ class Rk4Glue:
             v + (h / 6) * (a[0] + 2 * a[1] + 2 * a[2] + a[3]),
             f_end,
         )
-        self.final = ca.Function("rk4_final", [y, cmd] + a, [y_next], ["y", "rotor_cmd", "a1", "a2", "a3", "a4"], ["y_next"])
+        self.final = ca.Function("rk4_final", [y, cmd] + a + extra, [y_next],
+                                 ["y", "rotor_cmd", "a1", "a2", "a3", "a4"] + extra_names, ["y_next"])
 
 
 def cable_tension_expr(params: PlantParams, length, rate):
@@ -295,7 +343,12 @@ class MultibodyPlant:
 
 @dataclass(frozen=True)
 class TwinPlant:
-    """CasADi Functions of the plant, generated from the Pinocchio model (built once)."""
+    """CasADi Functions of the plant, generated from the Pinocchio model (built once).
+
+    With ``runtime_params`` (see :func:`build_twin_plant`), ``qdd`` takes a trailing ``pi``
+    (10 x 2: quad and payload dynamic parameters) and ``ode``, ``step``, ``tension`` a trailing
+    ``plant_p`` (:data:`RUNTIME_PLANT`); ``observe`` and ``payload`` are pure geometry either way.
+    """
 
     qdd: ca.Function  # (q, v, tau, fext) -> qdd, the articulated-body algorithm
     ode: ca.Function  # (y, rotor_cmd, d_quad, d_payload) -> dy/dt (rotor lag as an ODE)
@@ -304,19 +357,42 @@ class TwinPlant:
     tension: ca.Function  # y -> cable tension [N]
     payload: ca.Function  # y -> (payload position, payload velocity), world frame
     dt: float
+    runtime_params: bool = False
 
 
-def build_twin_plant(model: QuadPayloadModel, dt: float = 1e-3) -> TwinPlant:
-    """Generate the plant's CasADi Functions from ``model`` and ``robot/params.toml`` values."""
+def build_twin_plant(model: QuadPayloadModel, dt: float = 1e-3, runtime_params: bool = False) -> TwinPlant:
+    """Generate the plant's CasADi Functions from ``model`` and ``robot/params.toml`` values.
+
+    ``runtime_params=True``: the :data:`RUNTIME_PLANT` parameters (masses, cable rest length,
+    stiffness, damping, rotor time constant) are a trailing input ``plant_p`` of ``ode``, ``step``
+    and ``tension``, not numbers; the quad's and the payload's inertias enter the generated ABA
+    as inputs built from it (their rotational inertias stay the model's).
+    """
     p, lay, pm = model.params, model.layout, model.pin_model
-    twin = build_twin(pm)
     nq, nv, nj = lay.nq, lay.nv, pm.njoints
     y = ca.SX.sym("y", lay.state.size)
     cmd, dq, dp = ca.SX.sym("rotor_cmd", N_ROTORS), ca.SX.sym("d_quad", 3), ca.SX.sym("d_payload", 3)
     mix = ca.DM(mixer_matrix(p))
+    if runtime_params:
+        pp = ca.SX.sym("plant_p", RUNTIME_PLANT.size)
+        bodies = (model.quad_joint, model.payload_joint)
+        twin = build_twin(pm, inertia_inputs=bodies)
+        pi_cols = []
+        for joint, mass in zip(bodies, (pp[RUNTIME_PLANT.quad_mass], pp[RUNTIME_PLANT.payload_mass])):
+            if np.any(np.asarray(pm.inertias[joint].lever) != 0):
+                raise ValueError("runtime masses need the bodies' centres of mass at their joint origins")
+            col = ca.SX(ca.DM(np.asarray(pm.inertias[joint].toDynamicParameters(), dtype=float)))
+            col[0] = mass  # h = m c = 0: only the mass entry moves
+            pi_cols.append(col)
+        pi = ca.horzcat(*pi_cols)
+        sp = RuntimeParams(p, pp)
+        extra, extra_names = [pp], ["plant_p"]
+    else:
+        twin = build_twin(pm)
+        sp, extra, extra_names = p, [], []
 
     def tension_of(qv, vv):
-        return cable_tension_expr(p, qv[lay.cable], vv[lay.cable])
+        return cable_tension_expr(sp, qv[lay.cable], vv[lay.cable])
 
     def accel(qv, vv, tau, wrench):
         # rotor wrench (body frame) on the quad's joint; disturbances rotated into local frames
@@ -326,25 +402,26 @@ def build_twin_plant(model: QuadPayloadModel, dt: float = 1e-3) -> TwinPlant:
         fext = ca.SX.zeros(6, nj - 1)
         fext[:, model.quad_joint - 1] = wrench + ca.vertcat(Rq.T @ dq, ca.DM.zeros(3))
         fext[:3, model.payload_joint - 1] = fext[:3, model.payload_joint - 1] + Rp.T @ dp
-        return twin.qdd(qv, vv, tau, fext)
+        return twin.qdd(qv, vv, tau, fext, pi) if runtime_params else twin.qdd(qv, vv, tau, fext)
 
     q, v, f = y[:nq], y[nq:nq + nv], y[lay.state.rotor]
     tau_now = ca.SX.zeros(nv)
     tau_now[lay.cable] = -tension_of(q, v)
     u = mix @ f
+    io = ["y", "rotor_cmd", "d_quad", "d_payload"] + extra_names
     ode = ca.Function(
-        "plant_ode", [y, cmd, dq, dp],
-        [ca.vertcat(v, accel(q, v, tau_now, ca.vertcat(0, 0, u[0], u[1:])), (cmd - f) / p.rotor_time_constant)],
-        ["y", "rotor_cmd", "d_quad", "d_payload"], ["ydot"],
+        "plant_ode", [y, cmd, dq, dp] + extra,
+        [ca.vertcat(v, accel(q, v, tau_now, ca.vertcat(0, 0, u[0], u[1:])), (cmd - f) / sp.rotor_time_constant)],
+        io, ["ydot"],
     )
 
-    glue = Rk4Glue(p, lay, dt)
+    glue = Rk4Glue(p, lay, dt, runtime_params=runtime_params)
     acc = []
     for k, stage in enumerate(glue.stages):
-        qs, vs, tau_s, w_s = stage(y, cmd, *acc[:k])
+        qs, vs, tau_s, w_s = stage(y, cmd, *acc[:k], *extra)
         acc.append(accel(qs, vs, tau_s, w_s))
-    y_next = glue.final(y, cmd, *acc)
-    step = ca.Function("plant_step", [y, cmd, dq, dp], [y_next], ["y", "rotor_cmd", "d_quad", "d_payload"], ["y_next"])
+    y_next = glue.final(y, cmd, *acc, *extra)
+    step = ca.Function("plant_step", [y, cmd, dq, dp] + extra, [y_next], io, ["y_next"])
 
     # observation from world-frame geometry: positions from the placements, velocities by the
     # chain rule through them (d/dt p(q) = dp/dq v); alpha, beta, L from d = R_h - R_b
@@ -356,9 +433,10 @@ def build_twin_plant(model: QuadPayloadModel, dt: float = 1e-3) -> TwinPlant:
     Rq = R[:, 3 * (model.quad_joint - 1):3 * model.quad_joint]
     obs = observation_from_geometry(r_b, v_b, Rq, ca.jtimes(ca.vec(Rq), q, v), r_h, v_h)
     observe = ca.Function("observe", [y], [obs], ["y"], ["obs"])
-    tension = ca.Function("cable_tension", [y], [tension_of(q, v)], ["y"], ["T"])
+    tension = ca.Function("cable_tension", [y] + extra, [tension_of(q, v)], ["y"] + extra_names, ["T"])
     payload = ca.Function("payload_kinematics", [y], [r_h, v_h], ["y"], ["position", "velocity"])
-    return TwinPlant(qdd=twin.qdd, ode=ode, step=step, observe=observe, tension=tension, payload=payload, dt=dt)
+    return TwinPlant(qdd=twin.qdd, ode=ode, step=step, observe=observe, tension=tension, payload=payload, dt=dt,
+                     runtime_params=runtime_params)
 
 
 def observation_from_geometry(r_b, v_b, R, R_dot_vec, r_h, v_h):

@@ -12,6 +12,13 @@ external forces are expressed in each joint's local frame, as for ``pin.aba``.
 * ``qdd(q, v, tau, fext) -> a``: forward dynamics, ``fext`` a 6 x (njoints-1) matrix (joint j in
   column j-1), equal to ``pin.aba(model, data, q, v, tau, fext)``;
 * ``placements(q) -> (R_1..R_n stacked 3 x 3n, p 3 x n)``: world placements of every joint frame.
+
+With ``inertia_inputs`` (joint ids), the inertias of those bodies are runtime inputs instead of
+the model's numbers: ``qdd(q, v, tau, fext, pi)``, ``pi`` a 10 x k matrix whose column i holds
+the dynamic parameters of joint ``inertia_inputs[i]`` in Pinocchio's convention
+(``pin.Inertia.toDynamicParameters``: m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz,
+the rotational inertia about the joint frame's origin). One generated Function then serves every
+mass perturbation (the compiled closed loop, :mod:`toolkit.compiled`).
 """
 
 from __future__ import annotations
@@ -93,13 +100,34 @@ def _spatial_inertia(inertia: pin.Inertia) -> ca.DM:
     return ca.DM(np.asarray(inertia.matrix(), dtype=float))
 
 
-def build_twin(model: pin.Model, name_prefix: str = "twin") -> Twin:
-    """Generate the twin's Functions from ``model`` (any tree of the supported joint types)."""
+def spatial_inertia_from_dynamic_parameters(pi):
+    """6 x 6 spatial inertia [[m 1, -h^], [h^, I_O]] (Pinocchio's ``Inertia.matrix()``) from the
+    10 dynamic parameters pi = (m, h = m c, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz about the origin)."""
+    m, h = pi[0], pi[1:4]
+    I_O = ca.vertcat(
+        ca.horzcat(pi[4], pi[5], pi[7]),
+        ca.horzcat(pi[5], pi[6], pi[8]),
+        ca.horzcat(pi[7], pi[8], pi[9]),
+    )
+    H = _hat(h)
+    return ca.vertcat(ca.horzcat(m * ca.DM.eye(3), -H), ca.horzcat(H, I_O))
+
+
+def build_twin(model: pin.Model, name_prefix: str = "twin", inertia_inputs: tuple[int, ...] = ()) -> Twin:
+    """Generate the twin's Functions from ``model`` (any tree of the supported joint types).
+
+    ``inertia_inputs``: joint ids whose body inertias become the input ``pi`` of ``qdd`` (see the
+    module docstring); by default every inertia is the model's number.
+    """
     nq, nv, nj = model.nq, model.nv, model.njoints
     if nq != nv:
         raise QuadloadError("the CasADi twin needs nq == nv (no quaternion joints)")
+    inertia_inputs = tuple(int(j) for j in inertia_inputs)
+    if len(set(inertia_inputs)) != len(inertia_inputs) or not all(0 < j < nj for j in inertia_inputs):
+        raise QuadloadError(f"inertia_inputs = {inertia_inputs} must be distinct joint ids in 1..{nj - 1}")
     q, v, tau = ca.SX.sym("q", nq), ca.SX.sym("v", nv), ca.SX.sym("tau", nv)
     fext = ca.SX.sym("fext", 6, nj - 1)
+    pi = ca.SX.sym("pi", 10, len(inertia_inputs))
 
     kinds, S, liR, lip = [None] * nj, [None] * nj, [None] * nj, [None] * nj
     for j in range(1, nj):
@@ -124,7 +152,10 @@ def build_twin(model: pin.Model, name_prefix: str = "twin") -> Twin:
         vJ = S[j] @ v[iv:iv + nvj]
         vel[j] = _act_inv_motion(liR[j], lip[j], vel[model.parents[j]]) + vJ
         c[j] = _cross_motion(vel[j], vJ)
-        I = _spatial_inertia(model.inertias[j])
+        if j in inertia_inputs:
+            I = spatial_inertia_from_dynamic_parameters(pi[:, inertia_inputs.index(j)])
+        else:
+            I = _spatial_inertia(model.inertias[j])
         IA[j] = ca.SX(I)
         pA[j] = _cross_force(vel[j], I @ vel[j]) - fext[:, j - 1]
 
@@ -162,7 +193,10 @@ def build_twin(model: pin.Model, name_prefix: str = "twin") -> Twin:
         oR[j] = oR[parent] @ liR[j]
         op[j] = op[parent] + oR[parent] @ lip[j]
 
-    f_qdd = ca.Function(f"{name_prefix}_qdd", [q, v, tau, fext], [qdd], ["q", "v", "tau", "fext"], ["qdd"])
+    if inertia_inputs:
+        f_qdd = ca.Function(f"{name_prefix}_qdd", [q, v, tau, fext, pi], [qdd], ["q", "v", "tau", "fext", "pi"], ["qdd"])
+    else:
+        f_qdd = ca.Function(f"{name_prefix}_qdd", [q, v, tau, fext], [qdd], ["q", "v", "tau", "fext"], ["qdd"])
     f_pl = ca.Function(
         f"{name_prefix}_placements", [q], [ca.horzcat(*oR[1:]), ca.horzcat(*op[1:])], ["q"], ["R", "p"]
     )

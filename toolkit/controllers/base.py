@@ -20,7 +20,12 @@ from toolkit.simulate import ControllerStop, ExitStatus
 
 
 class CasadiLawController:
-    """Wraps a law Function as a :class:`toolkit.simulate.Controller`."""
+    """Wraps a law Function as a :class:`toolkit.simulate.Controller`.
+
+    ``domain(obs) -> reason | None`` stops the run (ControllerStop, CONSTRAINT_VIOLATED) where the
+    law is undefined; ``domain_margin(obs, p) -> margins`` is the same test as a CasADi Function
+    (inside exactly where every margin > 0), for the compiled loop.
+    """
 
     def __init__(
         self,
@@ -34,6 +39,7 @@ class CasadiLawController:
         z_upper: np.ndarray | None = None,
         domain: Callable[[np.ndarray], str | None] | None = None,
         logged: Sequence[str] | None = None,
+        domain_margin: ca.Function | None = None,
     ):
         self.name, self.law, self.dt = name, law, float(dt)
         self.p = np.asarray(p, dtype=float).copy()
@@ -45,6 +51,11 @@ class CasadiLawController:
         self.z_lower = np.full(nz, -np.inf) if z_lower is None else np.asarray(z_lower, float)
         self.z_upper = np.full(nz, np.inf) if z_upper is None else np.asarray(z_upper, float)
         self.domain = domain
+        # the same domain as a CasADi Function (obs, p) -> margins, inside where every margin > 0:
+        # the compiled closed loop (toolkit.compiled) evaluates it in its Function
+        if domain_margin is not None and domain is None:
+            raise ValueError("domain_margin needs the domain check it mirrors")
+        self.domain_margin = domain_margin
         self.signal_names = tuple(self.z_names if logged is None else logged)
         self._log_idx = [self.z_names.index(n) for n in self.signal_names]
         # buffers: one law evaluation costs about 0.3 us of call overhead

@@ -121,12 +121,25 @@ def barrier_domain(k_c: np.ndarray):
     return check
 
 
+_DOMAIN: list[ca.Function] = []
+
+
+def barrier_domain_margin() -> ca.Function:
+    """``barrier_domain_margin(obs, p) -> k_c - |R_b|`` [m] (3): the barrier law's domain
+    (:func:`barrier_domain`) as a Function, k_c from p (:data:`ENERGY_P`); inside iff all > 0."""
+    if not _DOMAIN:
+        obs, p = ca.SX.sym("obs", OBS.size), ca.SX.sym("p", ENERGY_P.size)
+        margin = p[ENERGY_P.k_c] - ca.fabs(obs[OBS.R_b])
+        _DOMAIN.append(ca.Function("barrier_domain_margin", [obs, p], [margin], ["obs", "p"], ["margin"]))
+    return _DOMAIN[0]
+
+
 def make_proposed(scenario, system) -> CasadiLawController:
     p, s = energy_params(scenario, system)
     return CasadiLawController(
         "proposed", energy_law(True, True), p, np.array([s["L_hat0"]]), 1.0 / scenario.rates.position_hz,
         z_names=("L_hat",), z_lower=np.array([p[ENERGY_P.L_min]]), z_upper=np.array([p[ENERGY_P.L_max]]),
-        domain=barrier_domain(np.asarray(scenario.task.k_c)),
+        domain=barrier_domain(np.asarray(scenario.task.k_c)), domain_margin=barrier_domain_margin(),
     )
 
 
