@@ -140,3 +140,40 @@ def test_payload_point_mass_regularisation_is_small(params):
         y = random_state(rng, lay)
         a0, a1 = (pl.derivative(y, np.zeros(4))[lay.nq:lay.nq + lay.nv] for pl in plants)
         np.testing.assert_allclose(a0, a1, rtol=1e-8, atol=1e-10)
+
+
+def _random_inertia(rng) -> pin.Inertia:
+    """A physically consistent body: mass, centre of mass off the origin, rotated principal axes."""
+    R = pin.exp3(rng.normal(size=3))
+    principal = rng.uniform(0.5, 1.5, 3) * 1e-2
+    return pin.Inertia(rng.uniform(0.05, 2.0), rng.normal(0.0, 0.05, 3), R @ np.diag(principal) @ R.T)
+
+
+def test_twin_with_inertia_inputs_matches_pinocchio(system, rng):
+    """qdd(q, v, tau, fext, pi) with the quad's and the payload's inertias as inputs (Pinocchio's
+    dynamic parameters) vs pin.aba on a model carrying those inertias, 40 seeded states and bodies:
+    <= 1e-9; one generated Function serves every body."""
+    pm0 = system.model.pin_model
+    bodies = (system.model.quad_joint, system.model.payload_joint)
+    twin = build_twin(pm0, inertia_inputs=bodies)
+    worst = 0.0
+    for _ in range(40):
+        pm = pin.Model(pm0)
+        inertias = [_random_inertia(rng) for _ in bodies]
+        for j, inertia in zip(bodies, inertias):
+            pm.inertias[j] = inertia
+        pi = np.column_stack([inertia.toDynamicParameters() for inertia in inertias])
+        q = rng.uniform(-1.2, 1.2, pm.nq)
+        q[system.model.layout.cable] = rng.uniform(0.2, 1.5)
+        v, tau = rng.normal(size=pm.nv), rng.normal(size=pm.nv)
+        F = rng.normal(size=(6, pm.njoints - 1))
+        fext = pin.StdVec_Force()
+        fext.append(pin.Force.Zero())
+        for j in range(1, pm.njoints):
+            fext.append(pin.Force(F[:, j - 1]))
+        ref = pin.aba(pm, pm.createData(), q, v, tau, fext)
+        got = np.asarray(twin.qdd(q, v, tau, F, pi)).ravel()
+        worst = max(worst, np.abs(ref - got).max())
+    assert worst <= 1e-9
+    with pytest.raises(QuadloadError, match="inertia_inputs"):
+        build_twin(pm0, inertia_inputs=(0,))

@@ -189,3 +189,47 @@ def test_cable_tension_law(params):
     assert cable_tension(params, L0 + 0.01, 0.0) == pytest.approx(k * 0.01)
     assert cable_tension(params, L0 + 0.001, -10.0) == 0.0  # a cable cannot push
     assert cable_tension(params, L0 + 0.01, 0.5) == pytest.approx(k * 0.01 + c * 0.5)
+
+
+def test_runtime_parameter_twin_matches_the_pin_plant_of_those_parameters(system, params, rng):
+    """The twin with runtime plant parameters (masses, cable rest length, stiffness, damping,
+    rotor lag) evaluated at perturbed values vs the pin.aba plant built for those values: step,
+    derivative and tension agree to 1e-9 at seeded states (one Function, many plants)."""
+    from tests.test_model import random_state
+    from toolkit.plant import RUNTIME_PLANT, build_twin_plant, runtime_plant_vector
+
+    twin = build_twin_plant(system.model, system.plant.dt, runtime_params=True)
+    assert [twin.step.name_in(i) for i in range(5)] == ["y", "rotor_cmd", "d_quad", "d_payload", "plant_p"]
+    lay = system.model.layout
+    worst = 0.0
+    for _ in range(8):
+        p = params.with_overrides({
+            "quad.mass": rng.uniform(0.5, 1.0), "payload.mass": rng.uniform(0.03, 0.2),
+            "cable.rest_length": rng.uniform(0.6, 1.1), "cable.stiffness": rng.uniform(200, 1500),
+            "cable.damping": rng.uniform(0.0, 3.0), "rotor.time_constant": rng.uniform(0.01, 0.05)})
+        plant = MultibodyPlant(load_model(p), system.plant.dt)
+        pp = runtime_plant_vector(p)
+        assert pp[RUNTIME_PLANT.payload_mass] == p.payload_mass
+        for _ in range(5):
+            y = random_state(rng, lay)
+            y[lay.cable] = p.cable_rest_length + rng.uniform(-0.05, 0.1)  # slack and taut
+            cmd, dq, dp = rng.uniform(0.0, 4.5, 4), rng.normal(size=3), rng.normal(size=3)
+            worst = max(
+                worst,
+                np.abs(np.asarray(twin.step(y, cmd, dq, dp, pp)).ravel() - plant.step(y, cmd, dq, dp)).max(),
+                np.abs(np.asarray(twin.ode(y, cmd, dq, dp, pp)).ravel() - plant.derivative(y, cmd, dq, dp)).max(),
+                abs(float(twin.tension(y, pp)) - plant.tension(y)),
+            )
+    assert worst <= 1e-9
+
+
+def test_runtime_params_refuse_derived_values(params):
+    """The symbolic view offers the fields only: a derived value (M + m) would mix numbers and symbols."""
+    import casadi as ca
+
+    from toolkit.plant import RUNTIME_PLANT, RuntimeParams
+
+    view = RuntimeParams(params, ca.SX.sym("p", RUNTIME_PLANT.size))
+    assert isinstance(view.cable_stiffness, ca.SX) and view.arm_length == params.arm_length
+    with pytest.raises(AttributeError, match="fields only"):
+        view.total_mass

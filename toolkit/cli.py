@@ -95,6 +95,10 @@ def cmd_demo(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.what == "compiled":
+        from toolkit.bench_compiled import main as bench_compiled_main
+
+        return bench_compiled_main(args)
     from toolkit.bench import main as bench_main
 
     return bench_main(args)
@@ -121,10 +125,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("cases", help="list the scenarios")
     p.set_defaults(func=lambda a: print("\n".join(__import__("toolkit.scenario", fromlist=["x"]).available_cases())) or 0)
 
-    p = sub.add_parser("bench", help="benchmarks (plant)")
-    p.add_argument("what", nargs="?", default="plant", choices=["plant"])
-    p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file")
+    p = sub.add_parser("bench", help="benchmarks (plant, compiled)")
+    p.add_argument("what", nargs="?", default="plant", choices=["plant", "compiled"])
+    p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file (merged into it if it exists)")
     p.add_argument("--seconds", type=float, default=30.0, help="simulated time per measurement [s]")
+    g = p.add_argument_group("compiled")
+    g.add_argument("--repeats", type=int, default=5, help="repeats per timing (median reported)")
+    g.add_argument("--rollouts", type=int, default=200, help="rollouts for the throughput figure")
+    g.add_argument("--rollout-seconds", type=float, default=20.0, help="simulated time per throughput rollout [s]")
+    g.add_argument("--workers", type=int, default=2, help="threads for the batched rollouts")
+    g.add_argument("--campaign", type=int, default=10_000, help="rollouts of the memory campaign (0: skip; 10,000 takes minutes)")
+    g.add_argument("--no-equivalence", action="store_true", help="skip the 12 full-length compiled-vs-reference comparisons")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -691,10 +691,10 @@ def _y0_of(scenario: Scenario, params: PlantParams, layout, y0) -> np.ndarray:
 
 def _sample(loop: CompiledLoop, scenario: Scenario, name: str, params: PlantParams, y0,
             controller_params: str, nominal: CasadiLawController | None) -> _Sample:
-    if controller_params == "matched":
+    if controller_params == "matched" and not (nominal is not None and params == scenario.plant):
         ctl = law_controller(scenario, name, params)
     else:
-        ctl = nominal
+        ctl = nominal  # built for the scenario's plant
     c = loop.constants(ctl.p, params, scenario.inner.vector(), scenario.task.yaw, ctl.dt, ctl.z_lower, ctl.z_upper)
     return _Sample(y0=_y0_of(scenario, params, loop.layout, y0), params=params, controller=ctl, c=c)
 
@@ -704,30 +704,33 @@ def _check_controller_params(value: str) -> None:
         raise QuadloadError(f"controller_params = {value!r} must be 'matched' (the law built for each sample's plant, as run_scenario does) or 'nominal' (built for the scenario's plant)")
 
 
-def rollout(scenario: Scenario, controller: str, *, y0=None, plant_params=None, monitors: Sequence[ca.Function] = (),
+def rollout(scenario: Scenario, controller, *, y0=None, plant_params=None, monitors: Sequence[ca.Function] = (),
             compile: bool = True, controller_params: str = "matched") -> Rollout:
-    """Run ``scenario`` with controller ``controller`` (a name) on the compiled closed loop.
+    """Run ``scenario`` with ``controller`` (a name, or a built controller) on the compiled loop.
 
     ``plant_params``: PlantParams or dotted overrides of the scenario's plant (default: the
     scenario's); ``y0``: plant state (default: the scenario's initial state for those
     parameters). ``controller_params='matched'`` builds the law for ``plant_params`` (what
     :func:`toolkit.run.run_scenario` does for a scenario with that plant); 'nominal' keeps the
-    scenario's. A controller that cannot be compiled says so (one line) and runs on the
-    reference path. Same trajectory as the reference loop (to rounding), same ExitStatus/reason.
+    scenario's (a built controller is always used as it is). A controller that cannot be
+    compiled says so (one line) and runs on the reference path. Same trajectory as the
+    reference loop to rounding, same ExitStatus and reason.
     """
     from toolkit.run import system_for
     from toolkit.system import build_system
 
     _check_controller_params(controller_params)
     params = _params_of(scenario, plant_params)
-    probe = make_controller(controller, scenario, system_for(scenario))
+    named = isinstance(controller, str)
+    probe = make_controller(controller, scenario, system_for(scenario)) if named else controller
     reason = compilable(probe)
     if reason is not None:
         warn_once(reason)
-        return _reference_rollout(scenario, controller, params, y0, monitors, controller_params)
+        return _reference_rollout(scenario, controller, params, y0, monitors, controller_params if named else "object")
     system = build_system(_fixed_part(params, scenario.plant), 1.0 / scenario.rates.plant_hz)
     loop = get_loop(system, probe, scenario.rates, monitors, compile)
-    sample = _sample(loop, scenario, controller, params, y0, controller_params, probe)
+    mode = controller_params if named else "nominal"
+    sample = _sample(loop, scenario, controller if named else None, params, y0, mode, probe)
     return _run_full(loop, scenario, sample)
 
 
@@ -751,7 +754,9 @@ def _run_full(loop: CompiledLoop, scenario: Scenario, sample: _Sample) -> Rollou
 def _reference_rollout(scenario: Scenario, controller: str, params: PlantParams, y0, monitors,
                        controller_params: str) -> Rollout:
     """The ``pin.aba`` loop (:func:`toolkit.simulate.simulate`) for a controller that cannot be
-    compiled; monitors are evaluated afterwards at the control steps (z and p_ctl empty)."""
+    compiled; monitors are evaluated afterwards at the control steps (z and p_ctl empty, so
+    only monitors that take empty ones are allowed). ``controller_params`` 'object': the
+    controller is a built one."""
     from toolkit.run import system_for
     from toolkit.simulate import simulate
 
@@ -759,8 +764,12 @@ def _reference_rollout(scenario: Scenario, controller: str, params: PlantParams,
     system = system_for(sc)
     for fn in monitors:
         _check_monitor(fn, (system.model.layout.state.size,) * 2 + (0, 0, RUNTIME_PLANT.size))
-    ctl = make_controller(controller, sc if controller_params == "matched" else scenario,
-                          system if controller_params == "matched" else system_for(scenario))
+    if controller_params == "object":  # a built controller, used as it is
+        ctl = controller
+    elif controller_params == "matched":
+        ctl = make_controller(controller, sc, system)
+    else:
+        ctl = make_controller(controller, scenario, system_for(scenario))
     y = _y0_of(scenario, params, system.model.layout, y0)
     t0 = time.perf_counter()
     traj = simulate(system, ctl, y, sc.duration_s, np.asarray(sc.task.set_point), sc.inner.vector(), yaw_d=sc.task.yaw,

@@ -1,0 +1,393 @@
+"""The compiled closed loop (toolkit.compiled) against the pin.aba reference loop.
+
+Compiled artifacts are cached (``$QUADLOAD_CACHE`` or ``.cache/quadload``): the first session on
+a clean clone compiles four loops (a few seconds each), later sessions load them.
+"""
+
+import dataclasses
+import json
+import pickle
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from toolkit import compiled
+from toolkit.compiled import (
+    BatchRunner, CompiledLoop, SampleSummaries, compile_functions, disturbance_table, rollout, rollout_batch,
+)
+from toolkit.controllers import make_controller
+from toolkit.controllers.base import CasadiLawController
+from toolkit.controllers.energy_blf import ENERGY_P
+from toolkit.errors import QuadloadError
+from toolkit.plant import RUNTIME_PLANT
+from toolkit.run import run_scenario, system_for
+from toolkit.scenario import load_scenario
+from toolkit.simulate import Disturbance, ExitStatus, simulate
+from toolkit.state import OBS
+
+LAWS = ("proposed", "energy", "pid", "lqr")
+
+
+def _diff(a, b) -> float:
+    """Largest |a - b|, NaN where exactly one side is NaN (both NaN: equal)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = np.where(np.isnan(a) & np.isnan(b), 0.0, np.abs(a - b))
+    return float(np.max(d, initial=0.0)) if not np.isnan(d).any() else float("nan")
+
+
+def assert_same(ref, got, tol=1e-8):
+    """Same record: status, reason, length, and every array to ``tol``."""
+    assert got.status is ref.status
+    assert got.reason == ref.reason
+    assert got.t.shape == ref.t.shape
+    for name in ("t", "state", "obs", "force_command", "rotor_command", "cable_tension", "payload_position",
+                 "payload_velocity", "set_point"):
+        a, b = getattr(ref, name), getattr(got, name)
+        assert a.shape == b.shape, name
+        assert _diff(a, b) <= tol, name
+    assert set(got.signals) == set(ref.signals)
+    for name, arr in ref.signals.items():
+        if name != "controller_time_s":
+            assert _diff(arr, got.signals[name]) <= tol, name
+
+
+def _short(case: str) -> list[str]:
+    # Case 3's pulse starts at 10.5 s: run past it; the others are cut to 3 s in the default suite
+    return ["duration_s=11"] if case == "case3" else ["duration_s=3"]
+
+
+@pytest.mark.parametrize("case", ["case1", "case2", "case3"])
+@pytest.mark.parametrize("law", LAWS)
+def test_compiled_matches_reference(case, law):
+    """Compiled loop vs the pin.aba reference loop, same integrator and rates: the same record
+    (every array <= 1e-8, same status and reason), Cases 1-3 (shortened), each law."""
+    sc = load_scenario(case, _short(case))
+    r = rollout(sc, law)
+    assert r.engine == "compiled"
+    assert_same(run_scenario(sc, law), r.trajectory)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["case1", "case2", "case3"])
+@pytest.mark.parametrize("law", LAWS)
+def test_compiled_matches_reference_full_cases(case, law):
+    """The issue's acceptance test: the full 30 s Cases 1-3, each law, <= 1e-8."""
+    sc = load_scenario(case)
+    assert_same(run_scenario(sc, law), rollout(sc, law).trajectory)
+
+
+def test_virtual_machine_gives_the_compiled_answers():
+    """compile=False (CasADi's VM) runs the same Functions: the same record as compiled, <= 1e-12."""
+    sc = load_scenario("case3", ["duration_s=10.8"])
+    a, b = rollout(sc, "proposed"), rollout(sc, "proposed", compile=False)
+    assert (a.engine, b.engine) == ("compiled", "casadi-vm")
+    assert_same(a.trajectory, b.trajectory, tol=1e-12)
+
+
+@pytest.mark.parametrize("overrides, disturbance, law, status, words", [
+    (["limits.max_position_error_m=3"], None, "pid", ExitStatus.DIVERGED, "from the set point"),  # at t = 0
+    (["limits.max_tilt_deg=12", "duration_s=1"], None, "lqr", ExitStatus.DIVERGED, "tilt"),
+    (["limits.max_speed_m_s=1", "duration_s=1"], None, "pid", ExitStatus.DIVERGED, "speed"),
+    (["task.k_c=5,5,2.02", "duration_s=10"], None, "proposed", ExitStatus.CONSTRAINT_VIOLATED, "barrier box left"),
+    (["duration_s=2"], ("quad", 25.0), "energy", ExitStatus.CONSTRAINT_VIOLATED, "swing"),
+    (["duration_s=2", "plant.cable.min_length=0.6"], ("payload", 10.0), "lqr", ExitStatus.CONSTRAINT_VIOLATED, "cable length"),
+])
+def test_stops_match_reference(overrides, disturbance, law, status, words):
+    """Each stopping condition, found after the fact by scanning, stops at the reference loop's
+    row with its status and reason, and the kept rows are the same (hold at the last row too)."""
+    case = "case2" if disturbance else "case1"
+    sc = load_scenario(case, overrides)
+    if disturbance:
+        body, f = disturbance
+        force = (f, 0.0, 0.0) if body == "quad" else (0.0, 0.0, f)
+        sc = dataclasses.replace(sc, disturbances=(Disturbance(body, 0.5, 0.3 if body == "payload" else 1.0, force),))
+    ref = run_scenario(sc, law)
+    assert ref.status is status and words in ref.reason
+    assert_same(ref, rollout(sc, law).trajectory)
+
+
+def _nan_law_controller(sc, system):
+    """PID whose force turns NaN once the quad is 0.5 m along x: the reference raises
+    NON_FINITE at that control step, with the bad command in its record."""
+    base = make_controller("pid", sc, system)
+    obs, z, p = ca.SX.sym("obs", OBS.size), ca.SX.sym("z", base.z0.size), ca.SX.sym("p", base.p.size)
+    F, zdot = base.law(obs, z, p)
+    F = ca.if_else(obs[OBS.R_b][0] > 0.5, np.nan, 1.0) * F
+    law = ca.Function("pid_nan_law", [obs, z, p], [F, zdot], ["obs", "z", "p"], ["F", "z_dot"])
+    return CasadiLawController("pid_nan", law, base.p, base.z0, base.dt, z_names=base.z_names, logged=())
+
+
+def test_non_finite_force_stops_like_the_reference():
+    sc = load_scenario("case1", ["duration_s=4"])
+    system = system_for(sc)
+    ref = run_scenario(sc, _nan_law_controller(sc, system), system)
+    assert ref.status is ExitStatus.NON_FINITE and "non-finite force command" in ref.reason
+    got = rollout(sc, _nan_law_controller(sc, system), compile=False).trajectory
+    assert np.isnan(got.force_command[-1]).all()
+    assert_same(ref, got)
+
+
+def test_first_stop_order_within_a_row():
+    """Synthetic rows: a non-finite next state at row i stops at i (the plant's reason, one
+    step later), before the observation at i + 1 that it makes non-finite."""
+    sc = load_scenario("case1", ["duration_s=0.02"])
+    ctl = make_controller("proposed", sc, system_for(sc))
+    n, P, dt = 21, 5, 1e-3
+    O = np.zeros((25, OBS.size))
+    O[:, OBS.R_b] = sc.task.set_point
+    O[:, OBS.L] = 1.0
+    Y = np.zeros((25, 22))
+    F = np.ones((5, 3))
+    dom = np.ones((5, 3))
+    Y[8], O[8] = np.nan, np.nan
+    stop = compiled._first_stop(O, Y, F, dom, ctl, sc, 0.1, n, P, dt)
+    assert (stop.last, stop.status, stop.kind) == (7, ExitStatus.NON_FINITE, "plant")
+    assert stop.reason == "t = 0.008 s: the plant state is not finite"
+    assert compiled._valid_periods(stop, P) == 2  # control rows 0 and 5 ran
+    dom[1, 2] = -1e-3  # the domain at row 5 comes first; confirmed by the controller's own check
+    O[5, OBS.R_b.start + 2] = sc.task.k_c[2] + 1e-3
+    stop = compiled._first_stop(O, Y, F, dom, ctl, sc, 0.1, n, P, dt)
+    assert (stop.last, stop.kind) == (5, "domain") and stop.reason.startswith("t = 0.005 s: barrier box left: |z|")
+
+
+def test_disturbance_table_rounds_like_the_reference():
+    sc = load_scenario("case3")
+    D, flags = disturbance_table(sc, 2200, 5, 1e-3)
+    rows = np.flatnonzero(np.any(D != 0, axis=1))
+    assert (rows[0], rows[-1]) == (10500, 10699)  # [10.5 s, 10.7 s) at 1 kHz
+    np.testing.assert_array_equal(D[10500, 3:], sc.disturbances[0].force)
+    assert np.flatnonzero(flags).tolist() == list(range(2100, 2140))
+
+
+# ------------------------------------------------------------------------------------------------
+# plant parameters as inputs
+
+@pytest.mark.parametrize("law", ["proposed", "lqr"])
+def test_perturbed_plant_matches_reference(law):
+    """One compiled artifact, perturbed masses/cable/rotor: the same record as the reference
+    loop on a scenario with that plant (the law built for it: 'matched')."""
+    over = {"payload.mass": 0.11, "quad.mass": 0.7, "cable.rest_length": 0.8, "cable.stiffness": 650.0,
+            "cable.damping": 0.4, "rotor.time_constant": 0.03}
+    sc = load_scenario("case2", ["duration_s=3"])
+    ref = run_scenario(load_scenario("case2", ["duration_s=3"], plant_overrides=over), law)
+    r = rollout(sc, law, plant_params=over)
+    assert_same(ref, r.trajectory)
+    assert r.trajectory.meta["plant_params"]["payload.mass"] == 0.11
+
+
+def test_nominal_controller_on_a_perturbed_plant():
+    """'nominal': the law keeps the scenario's masses (M, m, g in p) while the plant differs:
+    the reference loop with the nominal controller object on the perturbed plant."""
+    over = {"payload.mass": 0.12}
+    sc = load_scenario("case2", ["duration_s=3"])
+    sc_p = load_scenario("case2", ["duration_s=3"], plant_overrides=over)
+    nominal = make_controller("proposed", sc, system_for(sc))
+    assert nominal.p[ENERGY_P.m] == sc.plant.payload_mass
+    system_p = system_for(sc_p)
+    ref = simulate(system_p, nominal, sc_p.initial_state(system_p.model.layout), sc.duration_s,
+                   np.asarray(sc.task.set_point), sc.inner.vector(), rates=sc.rates, limits=sc.limits)
+    got = rollout(sc, "proposed", plant_params=over, controller_params="nominal").trajectory
+    assert_same(ref, got)
+    matched = rollout(sc, "proposed", plant_params=over).trajectory
+    assert np.abs(matched.state - got.state).max() > 1e-6  # the laws differ
+
+
+def test_fixed_parameters_are_checked(system):
+    sc = load_scenario("case1")
+    ctl = make_controller("pid", sc, system)
+    loop = compiled.get_loop(system, ctl, sc.rates)
+    other = sc.plant.with_overrides({"quad.inertia_xx": 0.01})
+    with pytest.raises(QuadloadError, match="'quad.inertia_xx' = 0.01 differs from the compiled loop's"):
+        loop.constants(ctl.p, other, sc.inner.vector(), 0.0, ctl.dt, ctl.z_lower, ctl.z_upper)
+
+
+# ------------------------------------------------------------------------------------------------
+# monitors
+
+def _monitors(twin):
+    y, ydot, pp = ca.SX.sym("y", 22), ca.SX.sym("y_dot", 22), ca.SX.sym("plant_p", RUNTIME_PLANT.size)
+    z, p = ca.SX.sym("z", 1), ca.SX.sym("p", ENERGY_P.size)
+    obs = twin.observe(y)
+    margin = ca.Function("barrier_margin", [y, ydot, z, p], [p[ENERGY_P.k_c] - ca.fabs(obs[OBS.R_b])])
+    tension = ca.Function("tension", [y, ydot, z, p, pp], [twin.tension(y, pp)])
+    raw = ca.Function("raw", [y, ydot, z, p], [ca.vertcat(ydot, z)])
+    return margin, tension, raw
+
+
+def test_monitors_match_values_from_the_reference_trajectory(system):
+    """Monitors evaluated inside the compiled Function at each control step vs the same
+    quantities from the reference record: barrier margin k_c - |R_b| (from the observations),
+    cable tension, y_dot (pin.aba derivative at the held rotor command, with the pulse) and the
+    controller state the law used (the L_hat logged one control step earlier)."""
+    sc = load_scenario("case3", ["duration_s=10.8"])
+    ref = run_scenario(sc, "proposed")
+    twin = compiled.build_twin_plant(system.model, 1e-3, runtime_params=True)
+    r = rollout(sc, "proposed", monitors=_monitors(twin))
+    rows = np.arange(0, len(ref.t) - 1, 5)
+    np.testing.assert_allclose(r.monitor_t, rows * 1e-3)
+    k_c = np.asarray(sc.task.k_c)
+    for i, axis in enumerate("xyz"):
+        m = r.monitors[f"barrier_margin[{i}]"]
+        assert np.abs(m - (k_c[i] - np.abs(ref.obs[rows, OBS.R_b][:, i]))).max() <= 1e-8, axis
+    assert np.abs(r.monitors["tension"] - ref.cable_tension[rows]).max() <= 1e-8
+    D, _ = disturbance_table(sc, rows[-1] // 5 + 1, 5, 1e-3)
+    ydot = np.column_stack([r.monitors[f"raw[{j}]"] for j in range(22)])
+    for k in (0, 1, 2100, 2101, len(rows) - 1):  # includes two steps inside the pulse
+        r_ = rows[k]
+        expect = system.plant.derivative(ref.state[r_], ref.rotor_command[r_], D[r_, :3], D[r_, 3:])
+        assert np.abs(ydot[k] - expect).max() <= 1e-8
+    L_hat_used = np.concatenate([[sc.table("controller")["L_hat0"]], ref.signals["L_hat"][rows[1:] - 1]])
+    assert np.abs(r.monitors["raw[22]"] - L_hat_used).max() <= 1e-12
+
+
+def test_bad_monitors_are_refused(system):
+    sc = load_scenario("case1", ["duration_s=1"])
+    y = ca.SX.sym("y", 22)
+    wrong = ca.Function("wrong", [y], [y[0]])
+    with pytest.raises(QuadloadError, match="monitor 'wrong' must be"):
+        rollout(sc, "pid", monitors=(wrong,))
+    z, p, yd = ca.SX.sym("z", 5), ca.SX.sym("p", 3), ca.SX.sym("y_dot", 22)
+    small_p = ca.Function("small_p", [y, yd, z, p], [y[0]])
+    with pytest.raises(QuadloadError, match=r"monitor 'small_p' input 3 \(p_ctl\) is \(3, 1\), expected \(19, 1\)"):
+        rollout(sc, "pid", monitors=(small_p,))
+
+
+# ------------------------------------------------------------------------------------------------
+# batches
+
+def _samples(sc, n, seed=7):
+    rng = np.random.default_rng(seed)
+    params = [{"payload.mass": float(rng.uniform(0.05, 0.12)), "cable.stiffness": float(rng.uniform(300, 700))}
+              for _ in range(n)]
+    lay = system_for(sc).model.layout
+    y0s = []
+    for p in params:
+        y0 = dataclasses.replace(sc, plant=sc.plant.with_overrides(p)).initial_state(lay)
+        y0[lay.alpha] += rng.uniform(-0.2, 0.2)
+        y0s.append(y0)
+    return np.array(y0s), params
+
+
+def test_batch_summaries_match_full_rollouts(system):
+    """Reduced mode: per-sample summaries (status, end, final state, monitor min/max/first
+    violation) equal those of full rollouts of the same samples; thread map == serial ==
+    processes; the worst samples come back in full."""
+    sc = load_scenario("case2", ["duration_s=2", "limits.max_swing_deg=30"])
+    twin = compiled.build_twin_plant(system.model, 1e-3, runtime_params=True)
+    mons = _monitors(twin)[:2]
+    y0s, params = _samples(sc, 6)
+    res = rollout_batch(sc, "proposed", y0s, params, monitors=mons, keep_worst=2, worst_by="barrier_margin[0]", batch=4)
+    s = res.summaries
+    assert len(s) == 6 and s.engine == "compiled"
+    for i in range(6):
+        full = rollout(sc, "proposed", y0=y0s[i], plant_params=params[i], monitors=mons)
+        tr = full.trajectory
+        assert s.status[i] == tr.status.value and s.reason[i] == tr.reason
+        assert s.t_end[i] == pytest.approx(tr.t[-1])
+        np.testing.assert_allclose(s.final_state[i], tr.state[-1], atol=1e-12)
+        for j, label in enumerate(s.monitor_labels):
+            v = full.monitors[label]
+            if not v.size:  # stopped at t = 0: no control step completed
+                assert np.isnan(s.monitor_min[i, j]) and np.isnan(s.monitor_first_negative_t[i, j])
+                continue
+            assert s.monitor_min[i, j] == pytest.approx(v.min(), abs=1e-12)
+            assert s.monitor_max[i, j] == pytest.approx(v.max(), abs=1e-12)
+            assert s.monitor_t_min[i, j] == pytest.approx(full.monitor_t[np.argmin(v)])
+            neg = np.flatnonzero(v < 0)
+            assert (np.isnan(s.monitor_first_negative_t[i, j]) if not neg.size
+                    else s.monitor_first_negative_t[i, j] == pytest.approx(full.monitor_t[neg[0]]))
+    assert {"finished", "constraint violated"} <= set(s.status)
+    order = np.argsort(np.nan_to_num(s.monitor_min[:, s.monitor("barrier_margin[0]")], nan=-np.inf), kind="stable")[:2]
+    assert list(res.worst_index) == list(s.index[order])
+    assert res.worst[0].trajectory.state.shape[1] == 22
+    for kw in ({"workers": 2}, {"workers": 2, "parallel": "processes"}):
+        other = rollout_batch(sc, "proposed", y0s, params, monitors=mons, keep_worst=0, batch=4, **kw).summaries
+        np.testing.assert_array_equal(other.final_state, s.final_state)
+        np.testing.assert_array_equal(other.monitor_min, s.monitor_min)
+        assert list(other.reason) == list(s.reason)
+
+
+def test_batch_runner_pickles_and_joins(system):
+    """A BatchRunner crosses a pickle (what Dask and process pools do) and runs there; chunk
+    summaries join in order."""
+    sc = load_scenario("case1", ["duration_s=1"])
+    y0s, params = _samples(sc, 4, seed=3)
+    runner = pickle.loads(pickle.dumps(BatchRunner(sc, "pid", batch=2)))
+    whole = runner(y0s, params)
+    parts = SampleSummaries.concat([runner(y0s[:1], params[:1], [0]), runner(y0s[1:], params[1:], [1, 2, 3])])
+    np.testing.assert_array_equal(parts.final_state, whole.final_state)
+    assert parts.index.tolist() == [0, 1, 2, 3]
+    assert whole.nbytes() < 10_000
+
+
+def test_batch_bad_input():
+    sc = load_scenario("case1", ["duration_s=1"])
+    with pytest.raises(QuadloadError, match="give y0s, plant_param_sets or both"):
+        rollout_batch(sc, "pid")
+    with pytest.raises(QuadloadError, match="y0s has 2 samples but plant_param_sets has 1"):
+        rollout_batch(sc, "pid", np.zeros((2, 22)), [{}])
+    with pytest.raises(QuadloadError, match="workers = 0 is out of range"):
+        rollout_batch(sc, "pid", np.zeros((1, 22)), workers=0)
+    with pytest.raises(QuadloadError, match="controller_params = 'best' must be"):
+        rollout_batch(sc, "pid", np.zeros((1, 22)), controller_params="best")
+    with pytest.raises(QuadloadError, match="plant parameter 'payload.mass' = -1 is out of range"):
+        rollout_batch(sc, "pid", plant_param_sets=[{"payload.mass": -1}])
+    with pytest.raises(QuadloadError, match="y0 must be 22 finite numbers"):
+        rollout(sc, "pid", y0=np.full(22, np.nan))
+
+
+# ------------------------------------------------------------------------------------------------
+# engines, compiler, cache
+
+def test_non_compilable_controller_says_so_and_runs_the_reference(capsys, monkeypatch):
+    monkeypatch.setattr(compiled, "_WARNED", set())
+    sc = load_scenario("swing", ["duration_s=0.5"])
+    r = rollout(sc, "hover")
+    assert r.engine == "reference"
+    assert_same(run_scenario(sc, "hover"), r.trajectory, tol=0.0)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["quadload: warning: controller 'hover' is not a CasADi law (CasadiLawController); it runs on the reference path"]
+
+
+def test_missing_compiler_falls_back_with_one_warning(capsys, monkeypatch, system):
+    monkeypatch.setattr(compiled, "_WARNED", set())
+    monkeypatch.setenv("CC", "no-such-compiler-quadload")
+    sc = load_scenario("case1", ["duration_s=0.5"])
+    ctl = make_controller("pid", sc, system)
+    loops = [CompiledLoop(system, ctl.law, ctl.z0.size, sc.rates) for _ in range(2)]
+    assert all(loop.engine == "casadi-vm" and loop.artifact is None for loop in loops)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("quadload: warning: no C compiler found")
+
+
+def test_artifacts_are_cached_by_hash(tmp_path, monkeypatch):
+    """Compiled once per content: a second request loads the file; a changed Function is a new file."""
+    monkeypatch.setenv("QUADLOAD_CACHE", str(tmp_path))
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f", [x], [ca.sin(x) * 2])
+    a = compile_functions([f], "unit")
+    b = compile_functions([f], "unit")
+    assert a.path.parent == tmp_path and not a.cached and b.cached and a.path == b.path and b.compile_s == 0.0
+    g = ca.Function("f", [x], [ca.sin(x) * 3])
+    c = compile_functions([g], "unit")
+    assert c.path != a.path
+    np.testing.assert_allclose(np.asarray(ca.external("f", str(c.path))([0.5, 1.0])).ravel(), 3 * np.sin([0.5, 1.0]))
+    assert not list(tmp_path.glob(".*"))  # no temporary files left
+
+
+@pytest.mark.slow
+def test_cli_bench_compiled_writes_and_merges_json(tmp_path):
+    """`quadload bench compiled --json` merges its figures into an existing file (tiny sizes here:
+    the figures themselves come from the benchmark script, not from this test)."""
+    from toolkit.cli import main
+
+    path = tmp_path / "bench.json"
+    path.write_text(json.dumps({"nmpc_solve_ms": 1.0}))
+    assert main(["bench", "compiled", "--json", str(path), "--seconds", "0.5", "--repeats", "1",
+                 "--rollouts", "4", "--rollout-seconds", "0.5", "--no-equivalence", "--campaign", "0"]) == 0
+    data = json.loads(path.read_text())
+    assert data["nmpc_solve_ms"] == 1.0
+    for key in ("case1_reference_wall_s", "case1_compiled_wall_s", "realtime_factor_compiled", "compile_s",
+                "cached_start_s", "rollouts_per_minute_multibody", "compiled_over_reference_wall_ratio"):
+        assert key in data and data[key] > 0, key
