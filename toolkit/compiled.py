@@ -64,12 +64,12 @@ from toolkit.state import OBS, Layout
 
 CACHE_ENV = "QUADLOAD_CACHE"
 DEFAULT_CACHE = Path(__file__).resolve().parents[1] / ".cache" / "quadload"
-# No -ffast-math: the NaN tests and IEEE rounding are part of the loop's semantics.
-# No -march=native: FMA contraction would move results by ~1e-11 over a run, and the cache
-# may be shared between machines.
-CFLAGS = ("-O2", "-fno-math-errno", "-fPIC", "-shared")
+# No -ffast-math: the NaN tests and IEEE semantics are part of the loop's. -march=native (about
+# a fifth faster here) lets the compiler fuse multiply-adds, which moves a 30 s run by ~1e-11
+# against the pin.aba loop; the cache key holds the CPU's model and flags, so a cache shared
+# between different machines keeps one artifact per CPU type.
+CFLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fPIC", "-shared")
 CHUNK_PERIODS = 100  # periods per compiled chunk (0.5 s at 200 Hz); the horizon is chunks + a tail
-ROW_BLOCK = 1000  # states per call of the compiled row quantities (tension, payload kinematics)
 ENGINES = ("compiled", "casadi-vm", "reference")
 _WARNED: set[str] = set()
 
@@ -113,6 +113,18 @@ def _compiler() -> tuple[str, str] | None:
     return path, (out.stdout.strip().splitlines() or ["unknown"])[0]
 
 
+def _cpu_fingerprint() -> str:
+    """The CPU's model name and feature flags (what -march=native compiles for)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        import platform
+
+        return f"{platform.machine()} {platform.processor()}"
+    keep = [ln for ln in lines if ln.startswith(("model name", "flags", "Features", "CPU part"))]
+    return "\n".join(dict.fromkeys(keep))  # the first processor's lines, once
+
+
 @dataclass(frozen=True)
 class Artifact:
     """A compiled shared library in the cache: its path, key and how it was obtained."""
@@ -132,7 +144,7 @@ def compile_functions(functions: Sequence[ca.Function], name: str, directory: Pa
         warn_once(f"no C compiler found (${'{'}CC{'}'} = {os.environ.get('CC', 'gcc')}); the compiled loop runs on CasADi's virtual machine (same answers, slower)")
         return None
     h = hashlib.sha256()
-    for part in (ca.__version__, cc[1], " ".join(CFLAGS)):
+    for part in (ca.__version__, cc[1], " ".join(CFLAGS), _cpu_fingerprint()):
         h.update(part.encode())
     for fn in functions:
         h.update(fn.serialize().encode())
@@ -206,14 +218,13 @@ class CompiledLoop:
     dt_c, z_lower, z_upper), ``d`` (6 x P, world-frame forces [N] on the quad then the payload
     per sub-step), ``flag`` (1 if the period has a disturbance)):
 
-    * ``period(flag, y, z, c, d) -> (y_end, z_end, Y, O, U, S, F, M, dom)``: Y, O, U, S the state,
-      observation, rotor command and inner-loop signals at each sub-step (ny x P, ...), F the force
-      command, M the monitors, dom the law's domain margins;
-    * ``chunk(y, z, c, D, flags) -> (y_end, z_end, Y, O, U, S, F, Z, M, dom)``:
+    * ``period(flag, y, z, c, d) -> (y_end, z_end, Y, O, U, S, K, F, M, dom)``: Y, O, U, S the
+      state, observation, rotor command and inner-loop signals at each sub-step (ny x P, ...), K
+      the cable tension and payload position and velocity (7 x P), F the force command, M the
+      monitors, dom the law's domain margins;
+    * ``chunk(y, z, c, D, flags) -> (y_end, z_end, Y, O, U, S, K, F, Z, M, dom)``:
       :data:`CHUNK_PERIODS` periods (``period.mapaccum``, the loop in C; Z is z after each
       period's update); :meth:`evaluate` chains chunks, then single periods, over the horizon;
-    * ``rows(Y, plant_p) -> (T, r_h, v_h)``: cable tension and payload kinematics of
-      :data:`ROW_BLOCK` states (columns).
     """
 
     def __init__(self, system, law: ca.Function, nz: int, rates, *, domain_margin: ca.Function | None = None,
@@ -247,22 +258,17 @@ class CompiledLoop:
         self.period = ca.Function.conditional("period", [period[False]], period[True])
         acc = self.period.mapaccum("chunk_acc", self.chunk_periods, [1, 2], [0, 1])
         self.chunk = self._chunk(acc)
-        y, pp = ca.SX.sym("y", ny), ca.SX.sym("plant_p", RUNTIME_PLANT.size)
-        r_h, v_h = twin.payload(y)
-        rows = ca.Function("rows1", [y, pp], [twin.tension(y, pp), r_h, v_h], ["y", "plant_p"], ["T", "r_h", "v_h"])
-        self.rows = rows.map("rows", "serial", ROW_BLOCK, [], [])
         self.build_s = time.perf_counter() - t0
         self.artifact: Artifact | None = None
         if compile:
-            self.artifact = compile_functions([self.chunk, self.period, self.rows], f"loop_{law.name()}", cache)
+            self.artifact = compile_functions([self.chunk, self.period], f"loop_{law.name()}", cache)
         if self.artifact is not None:
             path = str(self.artifact.path)
             self._chunk_fn = ca.external("chunk", path)
             self._period_fn = ca.external("period", path)
-            self._rows_fn = ca.external("rows", path)
             self.engine = "compiled"
         else:
-            self._chunk_fn, self._period_fn, self._rows_fn = self.chunk, self.period, self.rows
+            self._chunk_fn, self._period_fn = self.chunk, self.period
             self.engine = "casadi-vm"
         self._mapped: dict[tuple[str, int, int], ca.Function] = {}
 
@@ -271,7 +277,7 @@ class CompiledLoop:
         ny, nz, P, C = self.ny, self.nz, self.P, self.C
         y, z, c, d = ca.MX.sym("y", ny), ca.MX.sym("z", nz), ca.MX.sym("c", C.size), ca.MX.sym("d", 6, P)
         p_ctl, pp, gains, psi = c[C.p_ctl], c[C.plant_p], c[C.gains], c[C.psi_d]
-        obs0 = twin.observe(y)
+        obs0, r_h0, v_h0, T0 = twin.kinematics(y, pp)  # observation, payload and tension share one graph
         F, z_dot = law(obs0, z, p_ctl)
         if nz:
             x = z + c[C.dt_c] * z_dot
@@ -288,13 +294,13 @@ class CompiledLoop:
 
             def step(yk, u, dq, dp, pk):
                 return free(yk, u, pk)
-        Y, O, U, S = [], [], [], []
+        Y, O, U, S, Kin = [], [], [], [], []
         yk, u, sig = y, None, None
         for j in range(P):
-            obs = obs0 if j == 0 else twin.observe(yk)
+            obs, r_h, v_h, T = (obs0, r_h0, v_h0, T0) if j == 0 else twin.kinematics(yk, pp)
             if j % self.attitude_every == 0:
                 u, sig = inner(obs, F, psi, gains)
-            Y.append(yk), O.append(obs), U.append(u), S.append(sig)
+            Y.append(yk), O.append(obs), U.append(u), S.append(sig), Kin.append(ca.vertcat(T, r_h, v_h))
             yk = step(yk, u, d[:3, j], d[3:, j], pp)
         mons = []
         if self.monitors:
@@ -307,8 +313,10 @@ class CompiledLoop:
         dom = domain_margin(obs0, p_ctl) if domain_margin is not None else ca.MX(0, 1)
         return ca.Function(
             f"period_{'disturbed' if disturbed else 'free'}", [y, z, c, d],
-            [yk, z_next, ca.horzcat(*Y), ca.horzcat(*O), ca.horzcat(*U), ca.horzcat(*S), F, M, dom],
-            ["y", "z", "c", "d"], ["y_end", "z_end", "Y", "O", "U", "S", "F", "M", "dom"],
+            # dense outputs: the buffers are dense arrays (a structural zero would shift the values)
+            [ca.densify(e) for e in (yk, z_next, ca.horzcat(*Y), ca.horzcat(*O), ca.horzcat(*U), ca.horzcat(*S),
+                                     ca.horzcat(*Kin), F, M, dom)],
+            ["y", "z", "c", "d"], ["y_end", "z_end", "Y", "O", "U", "S", "K", "F", "M", "dom"],
         )
 
     def _chunk(self, acc: ca.Function) -> ca.Function:
@@ -318,8 +326,8 @@ class CompiledLoop:
         out = acc(flags, y, z, ca.repmat(c, 1, K), D)
         y_end = out[0][:, -1]
         z_end = out[1][:, -1] if self.nz else z
-        return ca.Function("chunk", [y, z, c, D, flags], [y_end, z_end, *out[2:7], out[1], *out[7:]],
-                           ["y", "z", "c", "D", "flags"], ["y_end", "z_end", "Y", "O", "U", "S", "F", "Z", "M", "dom"])
+        return ca.Function("chunk", [y, z, c, D, flags], [y_end, z_end, *out[2:8], out[1], *out[8:]],
+                           ["y", "z", "c", "D", "flags"], ["y_end", "z_end", "Y", "O", "U", "S", "K", "F", "Z", "M", "dom"])
 
     def mapped(self, which: str, batch: int, threads: int) -> ca.Function:
         """``chunk`` or ``period`` (the compiled ones, or the VM's) mapped over ``batch`` samples
@@ -363,15 +371,16 @@ class CompiledLoop:
     def evaluate(self, y0s: np.ndarray, z0s: np.ndarray, cs: np.ndarray, D: np.ndarray, flags: np.ndarray,
                  n_periods: int, threads: int = 1) -> dict[str, np.ndarray]:
         """Run ``len(y0s)`` samples over ``n_periods`` periods (chunks of :attr:`chunk_periods`,
-        then single periods); arrays per sample, rows in time: Y (B, P n, ny), O, U, S,
+        then single periods); arrays per sample, rows in time: Y (B, P n, ny), O, U, S, K (7: T, r_h, v_h),
         F (B, n, 3), Z (B, n, nz), M (B, n, n_mon), dom (B, n, n_dom). ``D`` is (P n, 6) (forces
         per plant step, shared by the samples), ``flags`` (n,)."""
         B, P, K = len(y0s), self.P, self.chunk_periods
         n_rows = P * n_periods
         shapes = {"Y": (n_rows, self.ny), "O": (n_rows, OBS.size), "U": (n_rows, N_ROTORS),
-                  "S": (n_rows, INNER_OUT.size), "F": (n_periods, 3), "Z": (n_periods, self.nz),
+                  "S": (n_rows, INNER_OUT.size), "K": (n_rows, 7), "F": (n_periods, 3), "Z": (n_periods, self.nz),
                   "M": (n_periods, self.n_mon), "dom": (n_periods, self.n_dom)}
-        names = ("Y", "O", "U", "S", "F", "Z", "M", "dom")
+        names = ("Y", "O", "U", "S", "K", "F", "Z", "M", "dom")
+        per_row = ("Y", "O", "U", "S", "K")
         out = {k: np.empty((B,) + s) for k, s in shapes.items()}
         y = np.array(y0s, dtype=float).reshape(B, self.ny)
         z = np.array(z0s, dtype=float).reshape(B, self.nz)
@@ -386,10 +395,10 @@ class CompiledLoop:
             fn = self.mapped(which, B, threads)
             buf, ev = fn.buffer()
             rows = P * width
-            tmp = {k: np.empty((B, rows if k in ("Y", "O", "U", "S") else width) + shapes[k][1:]) for k in names}
+            tmp = {k: np.empty((B, rows if k in per_row else width) + shapes[k][1:]) for k in names}
             res = [y_next, z_next] + [tmp[k] for k in names]
-            if which == "period":  # period outputs: y_end, z_end, Y, O, U, S, F, M, dom (Z is z_end)
-                res = [y_next, z_next] + [tmp[k] for k in ("Y", "O", "U", "S", "F", "M", "dom")]
+            if which == "period":  # period outputs: y_end, z_end, Y, O, U, S, K, F, M, dom (Z is z_end)
+                res = [y_next, z_next] + [tmp[k] for k in names if k != "Z"]
             for i, a in enumerate(res):
                 buf.set_res(i, memoryview(a))
             for j in range(count):
@@ -403,7 +412,7 @@ class CompiledLoop:
                     if k == "Z" and which == "period":
                         out["Z"][:, k0] = z_next
                         continue
-                    if k in ("Y", "O", "U", "S"):
+                    if k in per_row:
                         out[k][:, k0 * P:(k0 + width) * P] = tmp[k]
                     else:
                         out[k][:, k0:k0 + width] = tmp[k]
@@ -413,25 +422,6 @@ class CompiledLoop:
                 buf.set_res(0, memoryview(y_next))
                 buf.set_res(1, memoryview(z_next))
         return out
-
-    def row_quantities(self, Y: np.ndarray, plant_params: PlantParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Cable tension (k,), payload position and velocity (k, 3) of the state rows ``Y``."""
-        k, RB = len(Y), ROW_BLOCK
-        n_blk = -(-k // RB)
-        Yp = np.empty((n_blk * RB, self.ny))
-        Yp[:k] = Y
-        Yp[k:] = Y[-1] if k else 0.0
-        pp = np.tile(runtime_plant_vector(plant_params), (RB, 1))
-        T, r, v = np.empty(n_blk * RB), np.empty((n_blk * RB, 3)), np.empty((n_blk * RB, 3))
-        buf, ev = self._rows_fn.buffer()
-        buf.set_arg(1, memoryview(pp))
-        for b in range(n_blk):
-            s = slice(b * RB, (b + 1) * RB)
-            buf.set_arg(0, memoryview(Yp[s]))
-            for i, a in enumerate((T[s], r[s], v[s])):
-                buf.set_res(i, memoryview(a))
-            ev()
-        return T[:k], r[:k], v[:k]
 
 
 def _dotted_key(field_name: str) -> str:
@@ -636,7 +626,8 @@ def _record(loop: CompiledLoop, out: dict, b: int, sample: _Sample, scenario: Sc
             Fc[last], Uc[last], S_in[last], S_ctl[last] = Fc[last - 1], Uc[last - 1], S_in[last - 1], S_ctl[last - 1]
         if stop.kind == "force":
             Fc[last] = out["F"][b][last // P]
-    T, ph, vh = loop.row_quantities(Y, sample.params)
+    Kin = out["K"][b, :k]
+    T, ph, vh = Kin[:, 0].copy(), Kin[:, 1:4].copy(), Kin[:, 4:7].copy()
     signals = {name: S_ctl[:, j].copy() for j, name in enumerate(ctl.signal_names)}
     signals["euler_d"] = S_in[:, INNER_OUT.euler_d].copy()
     signals["thrust"] = S_in[:, INNER_OUT.thrust].copy()

@@ -358,6 +358,8 @@ class TwinPlant:
     payload: ca.Function  # y -> (payload position, payload velocity), world frame
     dt: float
     runtime_params: bool = False
+    # (y[, plant_p]) -> (obs, payload position, payload velocity, tension) from one expression graph
+    kinematics: ca.Function | None = None
 
 
 def build_twin_plant(model: QuadPayloadModel, dt: float = 1e-3, runtime_params: bool = False) -> TwinPlant:
@@ -435,8 +437,10 @@ def build_twin_plant(model: QuadPayloadModel, dt: float = 1e-3, runtime_params: 
     observe = ca.Function("observe", [y], [obs], ["y"], ["obs"])
     tension = ca.Function("cable_tension", [y] + extra, [tension_of(q, v)], ["y"] + extra_names, ["T"])
     payload = ca.Function("payload_kinematics", [y], [r_h, v_h], ["y"], ["position", "velocity"])
+    kinematics = ca.Function("kinematics", [y] + extra, [obs, r_h, v_h, tension_of(q, v)], ["y"] + extra_names,
+                             ["obs", "position", "velocity", "T"])
     return TwinPlant(qdd=twin.qdd, ode=ode, step=step, observe=observe, tension=tension, payload=payload, dt=dt,
-                     runtime_params=runtime_params)
+                     runtime_params=runtime_params, kinematics=kinematics)
 
 
 def observation_from_geometry(r_b, v_b, R, R_dot_vec, r_h, v_h):
