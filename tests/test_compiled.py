@@ -391,3 +391,18 @@ def test_cli_bench_compiled_writes_and_merges_json(tmp_path):
     for key in ("case1_reference_wall_s", "case1_compiled_wall_s", "realtime_factor_compiled", "compile_s",
                 "cached_start_s", "rollouts_per_minute_multibody", "compiled_over_reference_wall_ratio"):
         assert key in data and data[key] > 0, key
+
+
+def test_cli_simulate_on_the_compiled_engine(tmp_path):
+    """`quadload simulate --engine compiled` writes the same trajectory file as the reference engine."""
+    from toolkit.cli import main
+
+    runs = {}
+    for engine in ("reference", "compiled"):
+        out = tmp_path / engine
+        assert main(["simulate", "--case", "case1", "--controller", "pid", "--engine", engine, "--out", str(out),
+                     "--set", "duration_s=1"]) == 0
+        runs[engine] = np.load(out / "trajectory.npz")
+        assert json.loads((out / "metrics.json").read_text())["engine"] == engine
+    for name in ("quad_position", "payload_position", "rotor_command", "cable_tension"):
+        assert np.abs(runs["reference"][name] - runs["compiled"][name]).max() <= 1e-8, name

@@ -87,7 +87,7 @@ from toolkit.compiled import BatchRunner
 from toolkit.scenario import load_scenario
 t0 = time.perf_counter()
 sc = load_scenario("case1")
-runner = BatchRunner(sc, "proposed")
+runner = BatchRunner(sc, "proposed", compile=bool(int(sys.argv[1])))
 loop = runner.loop_for(sc.plant)
 loop.mapped("chunk", 1, 1).buffer()
 t1 = time.perf_counter()
@@ -102,12 +102,13 @@ from toolkit.bench_compiled import campaign_samples, bench_monitors
 from toolkit.compiled import rollout_batch
 from toolkit.run import system_for
 from toolkit.scenario import load_scenario
-n, seconds, workers = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+n, seconds, workers, compile = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), bool(int(sys.argv[4]))
 sc = load_scenario("case2", [f"duration_s={seconds}"])
 y0s, params = campaign_samples(sc, n, seed=11)
 mons = bench_monitors(system_for(sc))
 t0 = time.perf_counter()
-res = rollout_batch(sc, "proposed", y0s, params, monitors=mons, workers=workers, keep_worst=5, worst_by="margins[0]")
+res = rollout_batch(sc, "proposed", y0s, params, monitors=mons, workers=workers, keep_worst=5, worst_by="margins[0]",
+                    compile=compile)
 wall = time.perf_counter() - t0
 rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 print(json.dumps({"n": n, "wall_s": wall, "peak_rss_mib": rss, "finished": int(res.summaries.finished.sum()),
@@ -147,7 +148,7 @@ def _subprocess_json(code: str, *args: str, env=None) -> dict:
 
 
 def bench_compiled(seconds: float = 30.0, repeats: int = 5, rollouts: int = 200, rollout_seconds: float = 20.0,
-                   workers: int = 2, equivalence: bool = True, campaign: int = 10_000) -> dict:
+                   workers: int = 2, equivalence: bool = True, campaign: int = 10_000, compile: bool = True) -> dict:
     from toolkit import compiled
     from toolkit.controllers import make_controller
     from toolkit.run import run_scenario, system_for
@@ -161,20 +162,21 @@ def bench_compiled(seconds: float = 30.0, repeats: int = 5, rollouts: int = 200,
     ctl = make_controller("proposed", sc1, system)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        loop = compiled.CompiledLoop(system, ctl.law, ctl.z0.size, sc1.rates, domain_margin=ctl.domain_margin, cache=Path(tmp))
+        loop = compiled.CompiledLoop(system, ctl.law, ctl.z0.size, sc1.rates, domain_margin=ctl.domain_margin,
+                                     cache=Path(tmp), compile=compile)
         res["build_and_compile_s"] = time.perf_counter() - t0
         res["compile_s"] = loop.artifact.compile_s if loop.artifact else float("nan")
         res["functions_build_s"] = loop.build_s
-    rollout_engine = compiled.rollout(sc1, "proposed").engine  # warm: the cache in use and the loop
+    rollout_engine = compiled.rollout(sc1, "proposed", compile=compile).engine  # warm: the cache in use and the loop
     res["engine"] = rollout_engine
 
-    starts = [_subprocess_json(_START_SNIPPET) for _ in range(max(1, min(repeats, 3)))]
+    starts = [_subprocess_json(_START_SNIPPET, str(int(compile))) for _ in range(max(1, min(repeats, 3)))]
     res["cached_start_s"] = statistics.median(s["start_s"] for s in starts)
     res["cached_start_with_imports_s"] = statistics.median(s["with_imports_s"] for s in starts)
 
     ref_repeats = max(1, min(repeats, 3))  # the reference loop takes seconds per run
     res["case1_reference_wall_s"], res["case1_reference_runs_s"] = _median(lambda: run_scenario(sc1, "proposed", system), ref_repeats)
-    res["case1_compiled_wall_s"], res["case1_compiled_runs_s"] = _median(lambda: compiled.rollout(sc1, "proposed"), repeats)
+    res["case1_compiled_wall_s"], res["case1_compiled_runs_s"] = _median(lambda: compiled.rollout(sc1, "proposed", compile=compile), repeats)
     res["case1_simulated_s"] = seconds
     res["realtime_factor_compiled"] = seconds / res["case1_compiled_wall_s"]
     res["realtime_factor_reference"] = seconds / res["case1_reference_wall_s"]
@@ -185,14 +187,14 @@ def bench_compiled(seconds: float = 30.0, repeats: int = 5, rollouts: int = 200,
     sc2 = load_scenario("case2", [f"duration_s={rollout_seconds}"])
     mons = bench_monitors(system_for(sc2))
     y0s, params = campaign_samples(sc2, rollouts, seed=5)
-    compiled.rollout_batch(sc2, "proposed", y0s[:2], params[:2], monitors=mons, workers=workers, keep_worst=0)  # warm
-    wall, runs = _median(lambda: compiled.rollout_batch(sc2, "proposed", y0s, params, monitors=mons, workers=workers, keep_worst=0),
-                         max(1, min(repeats, 3)))
+    compiled.rollout_batch(sc2, "proposed", y0s[:2], params[:2], monitors=mons, workers=workers, keep_worst=0, compile=compile)  # warm
+    wall, runs = _median(lambda: compiled.rollout_batch(sc2, "proposed", y0s, params, monitors=mons, workers=workers, keep_worst=0,
+                                                        compile=compile), max(1, min(repeats, 3)))
     res["rollouts_batch_wall_s"], res["rollouts_batch_runs_s"] = wall, runs
     res["rollouts_n"], res["rollout_simulated_s"] = rollouts, rollout_seconds
     res["rollouts_per_minute_multibody"] = rollouts / wall * 60.0
     single, _ = _median(lambda: compiled.rollout_batch(sc2, "proposed", y0s[:rollouts // 4 or 1], params[:rollouts // 4 or 1],
-                                                       monitors=mons, workers=1, keep_worst=0), 1)
+                                                       monitors=mons, workers=1, keep_worst=0, compile=compile), 1)
     res["rollouts_per_minute_one_thread"] = (rollouts // 4 or 1) / single * 60.0
 
     if equivalence:
@@ -201,7 +203,7 @@ def bench_compiled(seconds: float = 30.0, repeats: int = 5, rollouts: int = 200,
             sc = load_scenario(case, [f"duration_s={seconds}"])
             sys_c = system_for(sc)
             for law in LAWS:
-                ref, got = run_scenario(sc, law, sys_c), compiled.rollout(sc, law).trajectory
+                ref, got = run_scenario(sc, law, sys_c), compiled.rollout(sc, law, compile=compile).trajectory
                 if got.state.shape != ref.state.shape or got.status is not ref.status:
                     d = float("inf")
                 else:
@@ -214,7 +216,7 @@ def bench_compiled(seconds: float = 30.0, repeats: int = 5, rollouts: int = 200,
         res["abs_diff_by_case"] = per
 
     if campaign:
-        out = _subprocess_json(_CAMPAIGN_SNIPPET, str(campaign), str(rollout_seconds), str(workers))
+        out = _subprocess_json(_CAMPAIGN_SNIPPET, str(campaign), str(rollout_seconds), str(workers), str(int(compile)))
         res["campaign_n"] = out["n"]
         res["campaign_wall_s"] = out["wall_s"]
         res["campaign_peak_rss_mib"] = out["peak_rss_mib"]
@@ -255,7 +257,7 @@ def main(args) -> int:
         if getattr(args, name) < low:
             raise QuadloadError(f"--{name} = {getattr(args, name)} is out of range: must be >= {low}")
     res = bench_compiled(args.seconds, args.repeats, args.rollouts, args.rollout_seconds, args.workers,
-                         not args.no_equivalence, args.campaign)
+                         not args.no_equivalence, args.campaign, compile=not args.no_compile)
     print("\n".join(report(res)))
     # the figure names stay as they are; run metadata gets a prefix (the file is shared)
     res = {(f"compiled_{k}" if k in ("repeats", "workers", "cflags", "engine", "machine", "load_average") else k): v

@@ -38,8 +38,12 @@ def _json_default(value):
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
-def simulate_to(out: Path, case: str, controller: str, overrides: list[str], html: bool = False) -> dict:
-    """Run one scenario and write ``trajectory.npz`` and ``metrics.json`` (and ``animation.html``)."""
+def simulate_to(out: Path, case: str, controller: str, overrides: list[str], html: bool = False,
+                engine: str = "reference") -> dict:
+    """Run one scenario and write ``trajectory.npz`` and ``metrics.json`` (and ``animation.html``).
+
+    ``engine``: 'reference' (the pin.aba loop), 'compiled' or 'vm' (toolkit.compiled, C or
+    CasADi's virtual machine; a controller that cannot be compiled runs on the reference)."""
     from toolkit import metrics
     from toolkit.run import run_scenario, system_for
     from toolkit.scenario import load_scenario
@@ -48,13 +52,19 @@ def simulate_to(out: Path, case: str, controller: str, overrides: list[str], htm
     scenario = load_scenario(case, overrides)
     system = system_for(scenario)
     t0 = time.perf_counter()
-    traj = run_scenario(scenario, controller, system)
+    if engine == "reference":
+        traj = run_scenario(scenario, controller, system)
+    else:
+        from toolkit.compiled import rollout
+
+        traj = rollout(scenario, controller, compile=engine == "compiled").trajectory
     wall = time.perf_counter() - t0
     p = scenario.plant
     m = metrics.compute(traj, scenario.task.k_c, p.total_mass * p.gravity)
     m["scenario"] = scenario.name
     m["controller"] = controller
     m["wall_time_s"] = wall
+    m["engine"] = traj.meta.get("engine", "reference")
     m["scenario_as_run"] = scenario.raw
     out.mkdir(parents=True, exist_ok=True)
     save_trajectory(traj, out / "trajectory.npz")
@@ -75,7 +85,7 @@ def _summary_line(name: str, m: dict) -> str:
 
 
 def cmd_simulate(args) -> int:
-    m = simulate_to(Path(args.out), args.case, args.controller, args.overrides, html=args.html)
+    m = simulate_to(Path(args.out), args.case, args.controller, args.overrides, html=args.html, engine=args.engine)
     print(_summary_line(args.controller, m))
     print(f"  {m['reason']}")
     print(f"wrote {Path(args.out) / 'trajectory.npz'} and {Path(args.out) / 'metrics.json'}")
@@ -113,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", required=True, help="controller name (see 'quadload controllers')")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--html", action="store_true", help="also write a self-contained animation.html")
+    p.add_argument("--engine", choices=["reference", "compiled", "vm"], default="reference",
+                   help="reference: the pin.aba loop; compiled: the closed loop as one compiled CasADi Function "
+                        "(cached in $QUADLOAD_CACHE or .cache/quadload); vm: the same on CasADi's virtual machine")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("demo", help="the main job (what 'make demo' runs)")
@@ -136,6 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--workers", type=int, default=2, help="threads for the batched rollouts")
     g.add_argument("--campaign", type=int, default=10_000, help="rollouts of the memory campaign (0: skip; 10,000 takes minutes)")
     g.add_argument("--no-equivalence", action="store_true", help="skip the 12 full-length compiled-vs-reference comparisons")
+    g.add_argument("--no-compile", action="store_true", help="measure CasADi's virtual machine instead of the compiled C")
     p.set_defaults(func=cmd_bench)
     return parser
 
