@@ -271,13 +271,13 @@ def _samples(sc, n, seed=7):
 
 def test_batch_summaries_match_full_rollouts(system):
     """Reduced mode: per-sample summaries (status, end, final state, monitor min/max/first
-    violation) equal those of full rollouts of the same samples; thread map == serial ==
+    violation) equal those of full rollouts of the same samples; threads == serial ==
     processes; the worst samples come back in full."""
     sc = load_scenario("case2", ["duration_s=2", "limits.max_swing_deg=30"])
     twin = compiled.build_twin_plant(system.model, 1e-3, runtime_params=True)
     mons = _monitors(twin)[:2]
     y0s, params = _samples(sc, 6)
-    res = rollout_batch(sc, "proposed", y0s, params, monitors=mons, keep_worst=2, worst_by="barrier_margin[0]", batch=4)
+    res = rollout_batch(sc, "proposed", y0s, params, monitors=mons, keep_worst=2, worst_by="barrier_margin[0]")
     s = res.summaries
     assert len(s) == 6 and s.engine == "compiled"
     for i in range(6):
@@ -302,7 +302,7 @@ def test_batch_summaries_match_full_rollouts(system):
     assert list(res.worst_index) == list(s.index[order])
     assert res.worst[0].trajectory.state.shape[1] == 22
     for kw in ({"workers": 2}, {"workers": 2, "parallel": "processes"}):
-        other = rollout_batch(sc, "proposed", y0s, params, monitors=mons, keep_worst=0, batch=4, **kw).summaries
+        other = rollout_batch(sc, "proposed", y0s, params, monitors=mons, keep_worst=0, **kw).summaries
         np.testing.assert_array_equal(other.final_state, s.final_state)
         np.testing.assert_array_equal(other.monitor_min, s.monitor_min)
         assert list(other.reason) == list(s.reason)
@@ -313,7 +313,7 @@ def test_batch_runner_pickles_and_joins(system):
     summaries join in order."""
     sc = load_scenario("case1", ["duration_s=1"])
     y0s, params = _samples(sc, 4, seed=3)
-    runner = pickle.loads(pickle.dumps(BatchRunner(sc, "pid", batch=2)))
+    runner = pickle.loads(pickle.dumps(BatchRunner(sc, "pid", threads=2)))
     whole = runner(y0s, params)
     parts = SampleSummaries.concat([runner(y0s[:1], params[:1], [0]), runner(y0s[1:], params[1:], [1, 2, 3])])
     np.testing.assert_array_equal(parts.final_state, whole.final_state)

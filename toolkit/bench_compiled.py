@@ -89,7 +89,7 @@ t0 = time.perf_counter()
 sc = load_scenario("case1")
 runner = BatchRunner(sc, "proposed", compile=bool(int(sys.argv[1])))
 loop = runner.loop_for(sc.plant)
-loop.mapped("chunk", 1, 1).buffer()
+loop.callers()
 t1 = time.perf_counter()
 print(json.dumps({"start_s": t1 - t0, "with_imports_s": t1 - t_imp, "engine": loop.engine,
                   "cached": bool(loop.artifact and loop.artifact.cached)}))

@@ -43,7 +43,9 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+import weakref
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -134,6 +136,7 @@ class Artifact:
     key: str
     compile_s: float  # compile time of this process (0.0 when it came from the cache)
     cached: bool  # loaded from the cache, not compiled now
+    prefix: str  # the C file's stem: CasADi prefixes its helper symbols with it
 
 
 def compile_functions(functions: Sequence[ca.Function], name: str, directory: Path | None = None) -> Artifact | None:
@@ -153,7 +156,7 @@ def compile_functions(functions: Sequence[ca.Function], name: str, directory: Pa
     directory = cache_dir() if directory is None else Path(directory)
     so = directory / f"{name}-{key}.so"
     if so.is_file():
-        return Artifact(path=so, key=key, compile_s=0.0, cached=True)
+        return Artifact(path=so, key=key, compile_s=0.0, cached=True, prefix=f"{name}_{key}")
     directory.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(dir=directory, prefix=f".{name}-") as tmp:
@@ -174,7 +177,7 @@ def compile_functions(functions: Sequence[ca.Function], name: str, directory: Pa
             warn_once(f"compiling {name} failed ({first}); running on CasADi's virtual machine")
             return None
         os.replace(tmp_so, so)  # whole or not at all; concurrent workers write the same bytes
-    return Artifact(path=so, key=key, compile_s=time.perf_counter() - t0, cached=False)
+    return Artifact(path=so, key=key, compile_s=time.perf_counter() - t0, cached=False, prefix=f"{name}_{key}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -264,14 +267,10 @@ class CompiledLoop:
         if compile:
             self.artifact = compile_functions([self.chunk, self.period], f"loop_{law.name()}", cache)
         if self.artifact is not None:
-            path = str(self.artifact.path)
-            self._chunk_fn = ca.external("chunk", path)
-            self._period_fn = ca.external("period", path)
+            self._lib = _NativeLibrary(self.artifact.path, self.artifact.prefix)
             self.engine = "compiled"
         else:
-            self._chunk_fn, self._period_fn = self.chunk, self.period
             self.engine = "casadi-vm"
-        self._mapped: dict[tuple[str, int, int], ca.Function] = {}
 
     # -- construction ---------------------------------------------------------------------------
     def _period(self, twin, inner, law, domain_margin, disturbed: bool) -> ca.Function:
@@ -330,21 +329,6 @@ class CompiledLoop:
         return ca.Function("chunk", [y, z, c, D, flags], [y_end, z_end, *out[2:8], out[1], *out[8:]],
                            ["y", "z", "c", "D", "flags"], ["y_end", "z_end", "Y", "O", "U", "S", "K", "F", "Z", "M", "dom"])
 
-    def mapped(self, which: str, batch: int, threads: int) -> ca.Function:
-        """``chunk`` or ``period`` (the compiled ones, or the VM's) mapped over ``batch`` samples
-        (inputs y, z, c stacked as columns; the disturbance inputs shared), on ``threads``
-        threads (CasADi's thread map: each thread has its own work arrays, the generated code
-        has no global state)."""
-        key = (which, batch, threads)
-        if key not in self._mapped:
-            fn = self._chunk_fn if which == "chunk" else self._period_fn
-            if batch > 1:
-                shared = [3, 4] if which == "chunk" else [0, 4]
-                fn = fn.map(f"{which}_x{batch}", "thread" if threads > 1 else "serial", batch, shared, [],
-                            {"max_num_threads": threads} if threads > 1 else {})
-            self._mapped[key] = fn
-        return self._mapped[key]
-
     # -- evaluation ---------------------------------------------------------------------------
     def constants(self, p_ctl, plant_params: PlantParams, gains, psi_d: float, dt_c: float, z_lower, z_upper) -> np.ndarray:
         """The ``c`` vector (:attr:`C`) of one sample."""
@@ -369,60 +353,140 @@ class CompiledLoop:
                     f"plant parameter '{key}' = {getattr(params, f.name):g} differs from the compiled loop's "
                     f"{getattr(self.base_params, f.name):g}; runtime inputs are only {', '.join(_dotted_runtime())}")
 
-    def evaluate(self, y0s: np.ndarray, z0s: np.ndarray, cs: np.ndarray, D: np.ndarray, flags: np.ndarray,
-                 n_periods: int, threads: int = 1) -> dict[str, np.ndarray]:
-        """Run ``len(y0s)`` samples over ``n_periods`` periods (chunks of :attr:`chunk_periods`,
-        then single periods); arrays per sample, rows in time: Y (B, P n, ny), O, U, S, K (7: T, r_h, v_h),
-        F (B, n, 3), Z (B, n, nz), M (B, n, n_mon), dom (B, n, n_dom). ``D`` is (P n, 6) (forces
-        per plant step, shared by the samples), ``flags`` (n,)."""
-        B, P, K = len(y0s), self.P, self.chunk_periods
+    def callers(self) -> tuple["_Caller", "_Caller"]:
+        """Fresh callers of ``chunk`` and ``period`` with their own work arrays (one pair per
+        thread): compiled ones are called through their C interface with the GIL released, so
+        threads run in parallel; the VM's through CasADi buffers (which hold the GIL)."""
+        if self.artifact is not None:
+            return _NativeCaller(self._lib, "chunk"), _NativeCaller(self._lib, "period")
+        return _BufferCaller(self.chunk), _BufferCaller(self.period)
+
+    def evaluate(self, y0: np.ndarray, z0: np.ndarray, c: np.ndarray, D: np.ndarray, flags: np.ndarray,
+                 n_periods: int, callers: tuple | None = None) -> dict[str, np.ndarray]:
+        """Run one sample over ``n_periods`` periods (chunks of :attr:`chunk_periods`, then
+        single periods). Arrays, rows in time: Y (P n, ny), O, U, S, K (7: T, r_h, v_h),
+        F (n, 3), Z (n, nz: z after each update), M (n, n_mon), dom (n, n_dom). ``D`` is (P n, 6)
+        (world-frame forces per plant step: quad, payload), ``flags`` (n,) (1: a disturbance in
+        that period). Thread-safe with one ``callers`` pair per thread."""
+        P, K = self.P, self.chunk_periods
         n_rows = P * n_periods
         shapes = {"Y": (n_rows, self.ny), "O": (n_rows, OBS.size), "U": (n_rows, N_ROTORS),
                   "S": (n_rows, INNER_OUT.size), "K": (n_rows, 7), "F": (n_periods, 3), "Z": (n_periods, self.nz),
                   "M": (n_periods, self.n_mon), "dom": (n_periods, self.n_dom)}
-        names = ("Y", "O", "U", "S", "K", "F", "Z", "M", "dom")
-        per_row = ("Y", "O", "U", "S", "K")
-        out = {k: np.empty((B,) + s) for k, s in shapes.items()}
-        y = np.array(y0s, dtype=float).reshape(B, self.ny)
-        z = np.array(z0s, dtype=float).reshape(B, self.nz)
-        c = np.ascontiguousarray(cs, dtype=float).reshape(B, self.C.size)
+        out = {k: np.empty(s) for k, s in shapes.items()}
+        y = np.array(y0, dtype=float).reshape(self.ny)
+        z = np.array(z0, dtype=float).reshape(self.nz)
+        c = np.ascontiguousarray(c, dtype=float).reshape(self.C.size)
         D = np.ascontiguousarray(D, dtype=float).reshape(n_rows, 6)
         flags = np.ascontiguousarray(flags, dtype=float).reshape(n_periods)
         y_next, z_next = np.empty_like(y), np.empty_like(z)
+        chunk, period = callers or self.callers()
         q, r = divmod(n_periods, K)
-        for which, count, width in (("chunk", q, K), ("period", r, 1)):
-            if not count:
-                continue
-            fn = self.mapped(which, B, threads)
-            buf, ev = fn.buffer()
-            rows = P * width
-            tmp = {k: np.empty((B, rows if k in per_row else width) + shapes[k][1:]) for k in names}
-            res = [y_next, z_next] + [tmp[k] for k in names]
-            if which == "period":  # period outputs: y_end, z_end, Y, O, U, S, K, F, M, dom (Z is z_end)
-                res = [y_next, z_next] + [tmp[k] for k in names if k != "Z"]
-            for i, a in enumerate(res):
-                buf.set_res(i, memoryview(a))
-            for j in range(count):
-                k0 = (q * K if which == "period" else 0) + j * width  # first period of this call
-                d_blk, f_blk = D[k0 * P:(k0 + width) * P], flags[k0:k0 + width]
-                args = [y, z, c, d_blk, f_blk] if which == "chunk" else [f_blk, y, z, c, d_blk]
-                for i, a in enumerate(args):
-                    buf.set_arg(i, memoryview(a))
-                ev()
-                for k in names:
-                    if k == "Z" and which == "period":
-                        out["Z"][:, k0] = z_next
-                        continue
-                    if k in per_row:
-                        out[k][:, k0 * P:(k0 + width) * P] = tmp[k]
-                    else:
-                        out[k][:, k0:k0 + width] = tmp[k]
-                y, y_next = y_next, y
-                z, z_next = z_next, z
-                res[0], res[1] = y_next, z_next
-                buf.set_res(0, memoryview(y_next))
-                buf.set_res(1, memoryview(z_next))
+        # chunk: (y, z, c, D, flags) -> (y_end, z_end, Y, O, U, S, K, F, Z, M, dom)
+        chunk.bind_arg(2, c)
+        for j in range(q):
+            k0 = j * K
+            rows = slice(k0 * P, (k0 + K) * P)
+            for i, a in enumerate((y, z, None, D[rows], flags[k0:k0 + K])):
+                if a is not None:
+                    chunk.bind_arg(i, a)
+            for i, k in enumerate(("Y", "O", "U", "S", "K"), start=2):
+                chunk.bind_res(i, out[k][rows])
+            for i, k in enumerate(("F", "Z", "M", "dom"), start=7):
+                chunk.bind_res(i, out[k][k0:k0 + K])
+            chunk.bind_res(0, y_next)
+            chunk.bind_res(1, z_next)
+            chunk()
+            y, y_next = y_next, y
+            z, z_next = z_next, z
+        # period: (flag, y, z, c, d) -> (y_end, z_end, Y, O, U, S, K, F, M, dom)
+        period.bind_arg(3, c)
+        for k0 in range(q * K, n_periods):
+            rows = slice(k0 * P, (k0 + 1) * P)
+            for i, a in enumerate((flags[k0:k0 + 1], y, z, None, D[rows])):
+                if a is not None:
+                    period.bind_arg(i, a)
+            for i, k in enumerate(("Y", "O", "U", "S", "K"), start=2):
+                period.bind_res(i, out[k][rows])
+            for i, k in enumerate(("F", "M", "dom"), start=7):
+                period.bind_res(i, out[k][k0:k0 + 1])
+            period.bind_res(0, y_next)
+            period.bind_res(1, out["Z"][k0])
+            period()
+            y, y_next = y_next, y
+            z = out["Z"][k0]
         return out
+
+
+class _BufferCaller:
+    """A CasADi Function called through a buffer (the VM, or any Function)."""
+
+    def __init__(self, fn: ca.Function):
+        self._buf, self._ev = fn.buffer()
+        self._keep: dict[tuple[str, int], np.ndarray] = {}
+
+    def bind_arg(self, i: int, a: np.ndarray) -> None:
+        self._keep["a", i] = a  # the buffer keeps a pointer: the array must outlive the call
+        self._buf.set_arg(i, memoryview(a))
+
+    def bind_res(self, i: int, a: np.ndarray) -> None:
+        self._keep["r", i] = a
+        self._buf.set_res(i, memoryview(a))
+
+    def __call__(self) -> None:
+        self._ev()
+
+
+class _NativeLibrary:
+    """A compiled artifact opened with ctypes: calls release the GIL."""
+
+    def __init__(self, path: Path, prefix: str):
+        import ctypes
+
+        self.ctypes = ctypes
+        self.lib = ctypes.CDLL(str(path))
+        int_size = getattr(self.lib, f"{prefix}_casadi_int_size")
+        int_size.restype = ctypes.c_int
+        self.int_type = {8: ctypes.c_int64, 4: ctypes.c_int32}[int_size()]
+        self.np_int = {8: np.int64, 4: np.int32}[int_size()]
+
+
+class _NativeCaller:
+    """One exported Function of a compiled artifact, called through CasADi's generated C interface
+    ``name(arg, res, iw, w, mem)`` with its own work arrays (one caller per thread)."""
+
+    def __init__(self, native: _NativeLibrary, name: str):
+        ct, lib = native.ctypes, native.lib
+        self._fn = getattr(lib, name)
+        self._fn.restype = ct.c_int
+        self._fn.argtypes = [ct.c_void_p, ct.c_void_p, ct.c_void_p, ct.c_void_p, ct.c_int]
+        work = getattr(lib, f"{name}_work")
+        sizes = [native.int_type() for _ in range(4)]
+        work(*[ct.byref(x) for x in sizes])
+        n_arg, n_res, n_iw, n_w = (int(x.value) for x in sizes)
+        self._arg = (ct.c_void_p * max(n_arg, 1))()
+        self._res = (ct.c_void_p * max(n_res, 1))()
+        self._iw = np.zeros(max(n_iw, 1), dtype=native.np_int)
+        self._w = np.zeros(max(n_w, 1))
+        self._keep: dict[tuple[str, int], np.ndarray] = {}
+        checkout, release = getattr(lib, f"{name}_checkout"), getattr(lib, f"{name}_release")
+        checkout.restype = ct.c_int
+        release.argtypes = [ct.c_int]
+        self._mem = checkout()
+        weakref.finalize(self, release, self._mem)
+
+    def bind_arg(self, i: int, a: np.ndarray) -> None:
+        self._keep["a", i] = a
+        self._arg[i] = a.ctypes.data
+
+    def bind_res(self, i: int, a: np.ndarray) -> None:
+        self._keep["r", i] = a
+        self._res[i] = a.ctypes.data
+
+    def __call__(self) -> None:
+        if self._fn(self._arg, self._res, self._iw.ctypes.data, self._w.ctypes.data, self._mem):
+            raise QuadloadError("the compiled closed loop returned an error")
+
 
 
 def _dotted_key(field_name: str) -> str:
@@ -606,18 +670,18 @@ class Rollout:
     wall_s: float  # wall time of the run (Functions built; compile excluded)
 
 
-def _record(loop: CompiledLoop, out: dict, b: int, sample: _Sample, scenario: Scenario, stop: _Stop,
+def _record(loop: CompiledLoop, out: dict, sample: _Sample, scenario: Scenario, stop: _Stop,
             engine: str, wall_s: float) -> Rollout:
     P, dt, ctl = loop.P, loop.dt, sample.controller
     k = stop.last + 1
-    Y = out["Y"][b, :k].copy()
-    O = out["O"][b, :k].copy()
+    Y = out["Y"][:k].copy()
+    O = out["O"][:k].copy()
     per = np.arange(k) // P
-    Fc = out["F"][b][per]
-    Uc = out["U"][b, :k].copy()
-    S_in = out["S"][b, :k].copy()
+    Fc = out["F"][per]
+    Uc = out["U"][:k].copy()
+    S_in = out["S"][:k].copy()
     log_idx = [ctl.z_names.index(s) for s in ctl.signal_names]
-    S_ctl = out["Z"][b][per][:, log_idx]
+    S_ctl = out["Z"][per][:, log_idx]
     last = stop.last
     if stop.kind != "plant":
         # the stopping row keeps the commands in force (zero-order hold), as the reference does
@@ -626,8 +690,8 @@ def _record(loop: CompiledLoop, out: dict, b: int, sample: _Sample, scenario: Sc
         else:
             Fc[last], Uc[last], S_in[last], S_ctl[last] = Fc[last - 1], Uc[last - 1], S_in[last - 1], S_ctl[last - 1]
         if stop.kind == "force":
-            Fc[last] = out["F"][b][last // P]
-    Kin = out["K"][b, :k]
+            Fc[last] = out["F"][last // P]
+    Kin = out["K"][:k]
     T, ph, vh = Kin[:, 0].copy(), Kin[:, 1:4].copy(), Kin[:, 4:7].copy()
     signals = {name: S_ctl[:, j].copy() for j, name in enumerate(ctl.signal_names)}
     signals["euler_d"] = S_in[:, INNER_OUT.euler_d].copy()
@@ -642,7 +706,7 @@ def _record(loop: CompiledLoop, out: dict, b: int, sample: _Sample, scenario: Sc
         set_point=np.asarray(scenario.task.set_point, dtype=float).copy(), layout=loop.layout, meta=meta,
     )
     nv = _valid_periods(stop, P)
-    M = out["M"][b, :nv]
+    M = out["M"][:nv]
     monitors = {label: M[:, j].copy() for j, label in enumerate(loop.monitor_labels)}
     return Rollout(trajectory=traj, monitor_t=np.arange(nv) * P * dt, monitors=monitors, engine=engine, wall_s=wall_s)
 
@@ -736,10 +800,10 @@ def _run_full(loop: CompiledLoop, scenario: Scenario, sample: _Sample) -> Rollou
     n_steps, N = _horizon_of(scenario, loop.P, loop.dt)
     D, flags = disturbance_table(scenario, N, loop.P, loop.dt)
     t0 = time.perf_counter()
-    out = loop.evaluate(sample.y0[None], sample.controller.z0[None], sample.c[None], D, flags, N)
-    stop = _first_stop(out["O"][0], out["Y"][0], out["F"][0], out["dom"][0], sample.controller, scenario,
+    out = loop.evaluate(sample.y0, sample.controller.z0, sample.c, D, flags, N)
+    stop = _first_stop(out["O"], out["Y"], out["F"], out["dom"], sample.controller, scenario,
                        sample.params.cable_min_length, n_steps + 1, loop.P, loop.dt)
-    rec = _record(loop, out, 0, sample, scenario, stop, loop.engine, 0.0)
+    rec = _record(loop, out, sample, scenario, stop, loop.engine, 0.0)
     return dataclasses.replace(rec, wall_s=time.perf_counter() - t0)
 
 
@@ -906,7 +970,8 @@ class BatchRunner:
     ``runner(y0s, plant_params, index) -> SampleSummaries``: ``y0s`` (n, ny) plant states or
     None (each sample's scenario initial state), ``plant_params`` a sequence of PlantParams or
     dotted-override mappings or None (the scenario's), ``index`` the samples' ids (default
-    0..n-1). ``threads``: CasADi thread map over ``batch`` samples per call.
+    0..n-1). ``threads``: samples run on that many threads (compiled engine: the compiled code
+    runs with the GIL released, so threads use the cores; the VM runs serially).
     """
 
     scenario: Scenario
@@ -915,14 +980,11 @@ class BatchRunner:
     controller_params: str = "matched"
     compile: bool = True
     threads: int = 1
-    batch: int = 8
 
     def __post_init__(self):
         _check_controller_params(self.controller_params)
         if not (isinstance(self.threads, int) and self.threads >= 1):
             raise QuadloadError(f"threads = {self.threads!r} is out of range: must be an integer >= 1")
-        if not (isinstance(self.batch, int) and self.batch >= 1):
-            raise QuadloadError(f"batch = {self.batch!r} is out of range: must be an integer >= 1")
 
     # -- what is shared by the samples -------------------------------------------------------
     def _probe(self) -> CasadiLawController | object:
@@ -982,17 +1044,28 @@ class BatchRunner:
         n_steps, N = _horizon_of(sc, loop.P, loop.dt)
         D, flags = disturbance_table(sc, N, loop.P, loop.dt)
         sp = np.asarray(sc.task.set_point, dtype=float)
-        for b0 in range(0, len(members), self.batch):
-            block = members[b0:b0 + self.batch]
-            samples = [_sample(loop, sc, self.controller, params[i], ys[i], self.controller_params, probe) for i in block]
-            out = loop.evaluate(np.stack([s.y0 for s in samples]), np.stack([s.controller.z0 for s in samples]),
-                                np.stack([s.c for s in samples]), D, flags, N, threads=min(self.threads, len(block)))
-            for b, (i, s) in enumerate(zip(block, samples)):
-                stop = _first_stop(out["O"][b], out["Y"][b], out["F"][b], out["dom"][b], s.controller, sc,
-                                   s.params.cable_min_length, n_steps + 1, loop.P, loop.dt)
-                k, nv = stop.last + 1, _valid_periods(stop, loop.P)
-                rows.put(i, int(idx[i]), stop.status, stop.reason, stop.last * loop.dt, out["O"][b, :k], out["Y"][b, stop.last],
-                         sp, out["M"][b, :nv], np.arange(nv) * loop.P * loop.dt)
+        local = threading.local()
+
+        def one(i: int) -> None:
+            if not hasattr(local, "callers"):
+                local.callers = loop.callers()  # work arrays per thread
+            s = _sample(loop, sc, self.controller, params[i], ys[i], self.controller_params, probe)
+            out = loop.evaluate(s.y0, s.controller.z0, s.c, D, flags, N, local.callers)
+            stop = _first_stop(out["O"], out["Y"], out["F"], out["dom"], s.controller, sc,
+                               s.params.cable_min_length, n_steps + 1, loop.P, loop.dt)
+            k, nv = stop.last + 1, _valid_periods(stop, loop.P)
+            rows.put(i, int(idx[i]), stop.status, stop.reason, stop.last * loop.dt, out["O"][:k], out["Y"][stop.last],
+                     sp, out["M"][:nv], np.arange(nv) * loop.P * loop.dt)
+
+        if self.threads > 1 and loop.engine == "compiled" and len(members) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(max_workers=self.threads) as pool:
+                for _ in pool.map(one, members):
+                    pass
+        else:
+            for i in members:
+                one(i)
 
     def _reference(self, params, ys, idx) -> SampleSummaries:
         rows = None
@@ -1046,15 +1119,15 @@ def worst_order(summaries: SampleSummaries, worst_by: str | Callable[[SampleSumm
 
 def rollout_batch(scenario: Scenario, controller: str, y0s=None, plant_param_sets=None, *,
                   monitors: Sequence[ca.Function] = (), controller_params: str = "matched", keep_worst: int = 5,
-                  worst_by=None, workers: int = 1, parallel: str = "threads", batch: int | None = None,
-                  compile: bool = True) -> BatchResult:
+                  worst_by=None, workers: int = 1, parallel: str = "threads", compile: bool = True) -> BatchResult:
     """Many rollouts of ``controller`` on ``scenario``: per-sample summaries, the ``keep_worst``
     worst in full (run again, deterministic, after the batch: memory stays bounded).
 
     Samples: ``y0s`` (n, ny) initial plant states and/or ``plant_param_sets`` (n PlantParams or
-    dotted-override mappings). Parallel: ``workers`` CasADi threads over each batch of samples
-    (``parallel='threads'``, one process) or ``workers`` processes (``'processes'``; the reference
-    path always uses processes). For Dask, map a :class:`BatchRunner` over chunks instead.
+    dotted-override mappings). Parallel: ``workers`` threads in this process (``parallel=
+    'threads'``; the compiled code runs with the GIL released) or ``workers`` processes
+    (``'processes'``; the reference path and the VM always use processes). For Dask, map a
+    :class:`BatchRunner` over chunks instead.
     """
     if not (isinstance(workers, int) and workers >= 1):
         raise QuadloadError(f"workers = {workers!r} is out of range: must be an integer >= 1")
@@ -1065,9 +1138,9 @@ def rollout_batch(scenario: Scenario, controller: str, y0s=None, plant_param_set
     t0 = time.perf_counter()
     threaded = parallel == "threads"
     runner = BatchRunner(scenario, controller, tuple(monitors), controller_params, compile,
-                         threads=workers if threaded else 1, batch=batch or (4 * workers if threaded else 8))
+                         threads=workers if threaded else 1)
     params, ys, idx = runner._inputs(y0s, plant_param_sets, None)
-    if workers > 1 and (not threaded or runner.compilable() is not None):
+    if workers > 1 and (not threaded or not compile or runner.compilable() is not None):
         summaries = _in_processes(runner, params, ys, idx, workers)
     else:
         summaries = runner(None if y0s is None else np.asarray(y0s), params, idx)
