@@ -35,8 +35,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import heapq
-import json
 import math
 import os
 import shutil
@@ -47,7 +45,7 @@ import threading
 import time
 import weakref
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -73,7 +71,6 @@ DEFAULT_CACHE = Path(__file__).resolve().parents[1] / ".cache" / "quadload"
 # between different machines keeps one artifact per CPU type.
 CFLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fPIC", "-shared")
 CHUNK_PERIODS = 100  # periods per compiled chunk (0.5 s at 200 Hz); the horizon is chunks + a tail
-ENGINES = ("compiled", "casadi-vm", "reference")
 _WARNED: set[str] = set()
 
 
@@ -353,7 +350,7 @@ class CompiledLoop:
                     f"plant parameter '{key}' = {getattr(params, f.name):g} differs from the compiled loop's "
                     f"{getattr(self.base_params, f.name):g}; runtime inputs are only {', '.join(_dotted_runtime())}")
 
-    def callers(self) -> tuple["_Caller", "_Caller"]:
+    def callers(self) -> tuple["_NativeCaller | _BufferCaller", "_NativeCaller | _BufferCaller"]:
         """Fresh callers of ``chunk`` and ``period`` with their own work arrays (one pair per
         thread): compiled ones are called through their C interface with the GIL released, so
         threads run in parallel; the VM's through CasADi buffers (which hold the GIL)."""
@@ -674,12 +671,12 @@ def _record(loop: CompiledLoop, out: dict, sample: _Sample, scenario: Scenario, 
             engine: str, wall_s: float) -> Rollout:
     P, dt, ctl = loop.P, loop.dt, sample.controller
     k = stop.last + 1
-    Y = out["Y"][:k].copy()
-    O = out["O"][:k].copy()
+    # views of the (private) outputs when most rows are kept, copies when a short record would
+    # otherwise hold the whole horizon's arrays alive
+    rows = (lambda a: a[:k]) if 2 * k > len(out["Y"]) else (lambda a: a[:k].copy())
+    Y, O, Uc, S_in, Kin = rows(out["Y"]), rows(out["O"]), rows(out["U"]), rows(out["S"]), rows(out["K"])
     per = np.arange(k) // P
     Fc = out["F"][per]
-    Uc = out["U"][:k].copy()
-    S_in = out["S"][:k].copy()
     log_idx = [ctl.z_names.index(s) for s in ctl.signal_names]
     S_ctl = out["Z"][per][:, log_idx]
     last = stop.last
@@ -691,8 +688,7 @@ def _record(loop: CompiledLoop, out: dict, sample: _Sample, scenario: Scenario, 
             Fc[last], Uc[last], S_in[last], S_ctl[last] = Fc[last - 1], Uc[last - 1], S_in[last - 1], S_ctl[last - 1]
         if stop.kind == "force":
             Fc[last] = out["F"][last // P]
-    Kin = out["K"][:k]
-    T, ph, vh = Kin[:, 0].copy(), Kin[:, 1:4].copy(), Kin[:, 4:7].copy()
+    T, ph, vh = Kin[:, 0], Kin[:, 1:4], Kin[:, 4:7]
     signals = {name: S_ctl[:, j].copy() for j, name in enumerate(ctl.signal_names)}
     signals["euler_d"] = S_in[:, INNER_OUT.euler_d].copy()
     signals["thrust"] = S_in[:, INNER_OUT.thrust].copy()
