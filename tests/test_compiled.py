@@ -406,3 +406,43 @@ def test_cli_simulate_on_the_compiled_engine(tmp_path):
         assert json.loads((out / "metrics.json").read_text())["engine"] == engine
     for name in ("quad_position", "payload_position", "rotor_command", "cable_tension"):
         assert np.abs(runs["reference"][name] - runs["compiled"][name]).max() <= 1e-8, name
+
+
+@pytest.mark.parametrize("overrides", [
+    ["duration_s=1.2347"],  # 1235 steps: not a whole number of control periods
+    ["duration_s=1.5", "rates.attitude_hz=500", "rates.position_hz=100"],  # inner loop every 2 steps, P = 10
+])
+def test_rates_and_odd_durations_match_reference(overrides):
+    sc = load_scenario("case2", overrides)
+    assert_same(run_scenario(sc, "proposed"), rollout(sc, "proposed").trajectory)
+
+
+def test_monitors_on_the_reference_path(system):
+    """A controller that cannot be compiled runs on the reference path; monitors with empty z and
+    p_ctl are evaluated afterwards at its control steps (here: the cable tension)."""
+    twin = compiled.build_twin_plant(system.model, 1e-3, runtime_params=True)
+    y, ydot, pp = ca.SX.sym("y", 22), ca.SX.sym("y_dot", 22), ca.SX.sym("plant_p", RUNTIME_PLANT.size)
+    z, p = ca.SX.sym("z", 0), ca.SX.sym("p", 0)
+    tension = ca.Function("tension", [y, ydot, z, p, pp], [twin.tension(y, pp)])
+    sc = load_scenario("swing", ["duration_s=0.5"])
+    r = rollout(sc, "hover", monitors=(tension,))
+    rows = np.arange(0, len(r.trajectory.t) - 1, 5)
+    assert r.engine == "reference"
+    np.testing.assert_allclose(r.monitors["tension"], r.trajectory.cable_tension[rows], atol=1e-12)
+    needs_z = ca.Function("needs_z", [y, ydot, ca.SX.sym("z1", 1), p], [y[0]])
+    with pytest.raises(QuadloadError, match="monitor 'needs_z' input 2"):
+        rollout(sc, "hover", monitors=(needs_z,))
+
+
+@pytest.mark.slow
+def test_batch_runner_on_dask_processes():
+    """The campaign layer's way in: a BatchRunner shipped to Dask worker processes, summaries
+    joined in order, equal to running it here."""
+    import dask
+
+    sc = load_scenario("case1", ["duration_s=1"])
+    y0s, params = _samples(sc, 4, seed=5)
+    runner = BatchRunner(sc, "lqr")
+    parts = [dask.delayed(runner)(y0s[a:b], params[a:b], np.arange(a, b)) for a, b in ((0, 2), (2, 4))]
+    joined = SampleSummaries.concat(dask.compute(*parts, scheduler="processes", num_workers=2))
+    np.testing.assert_array_equal(joined.final_state, runner(y0s, params).final_state)
