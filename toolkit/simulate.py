@@ -424,8 +424,9 @@ def simulate(
     Y = np.empty((n, lay.state.size))
     O = np.empty((n, OBS.size))
     P = np.empty((n, 7))  # tension, payload position, payload velocity
-    Fc = np.full((n, 3), np.nan)  # written at control steps, held in between (filled after the loop)
-    S_ctl = np.full((n, len(controller.signal_names)), np.nan)
+    Fc = np.zeros((n, 3))  # written at control steps, held in between (filled after the loop)
+    S_ctl = np.zeros((n, len(controller.signal_names)))
+    written = np.zeros(n, dtype=bool)
     In = np.empty((n, n_in))  # rotor commands and inner-loop signals
     ctl_time = np.zeros(n)
 
@@ -495,6 +496,7 @@ def simulate(
             F_buf[:] = F
             Fc[i] = F_buf
             S_ctl[i] = controller.signals()
+            written[i] = True
             if not math.isfinite(F_buf.sum()):
                 status, reason, last = ExitStatus.NON_FINITE, f"t = {t:.3f} s: controller {controller.name} returned a non-finite force command {F_buf.tolist()}", i
                 In[i] = inner_buf
@@ -508,7 +510,7 @@ def simulate(
             break
 
     k = last + 1
-    Fc, S_ctl = _hold(Fc[:k]), _hold(S_ctl[:k])
+    Fc, S_ctl = _hold(Fc[:k], written[:k]), _hold(S_ctl[:k], written[:k])
     S_in = In[:k, N_ROTORS:]
     signals = {name: S_ctl[:, j].copy() for j, name in enumerate(controller.signal_names)}
     for name in INNER_OUT.fields:
@@ -522,17 +524,21 @@ def simulate(
     )
 
 
-def _hold(a: np.ndarray) -> np.ndarray:
-    """Zero-order hold: each NaN row takes the last written row before it (zeros before the first)."""
+def _hold(a: np.ndarray, written: np.ndarray) -> np.ndarray:
+    """Zero-order hold: each row not ``written`` takes the last written row before it (zeros before the first)."""
     if a.size == 0:
         return a.copy()
-    written = ~np.isnan(a[:, 0]) if a.shape[1] else np.zeros(a.shape[0], bool)
     idx = np.where(written, np.arange(a.shape[0]), -1)
     np.maximum.accumulate(idx, out=idx)
     out = np.zeros_like(a)
     ok = idx >= 0
     out[ok] = a[idx[ok]]
     return out
+
+
+def check_stop(obs: np.ndarray, set_point: np.ndarray, limits: Limits, min_len: float) -> tuple[ExitStatus, str] | None:
+    """The first stopping condition an observation meets, or None (what the loop checks each step)."""
+    return _Checker(np.asarray(set_point, dtype=float), limits, min_len)(obs)
 
 
 class _Checker:
