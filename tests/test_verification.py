@@ -80,13 +80,15 @@ def test_barrier_violation_reported_at_the_right_time():
 def test_two_vdot_computations_agree():
     """grad V . s_dot against the finite difference of V over each interval.
     Design plant (adaptive integration, exact quadrature): gap <= 1e-4 of max |V_dot|.
-    Multibody (1 kHz samples, elastic cable, rotor lag): p99 of the gap <= 1e-3 of max |V_dot|."""
+    Multibody, pin.aba loop (1 kHz samples, elastic cable, rotor lag): p99 of the gap <= 1e-3 of
+    max |V_dot|; compiled loop (V at the 200 Hz control steps only): p99 <= 1e-2."""
     spec = CampaignSpec(case="case2", controller="proposed", plant="design", seed=5, samples=6, overrides=EQUAL_KH)
     for r in run_serial(spec):
         assert r["vdot_agreement"]["max_abs"] <= 1e-4 * r["vdot_scale"]
-    spec = CampaignSpec(case="case2", controller="proposed", plant="multibody", seed=5, samples=1)
-    r = evaluate_index(spec, 0)
-    assert r["vdot_agreement"]["p99_abs"] <= 1e-3 * r["vdot_scale"]
+    for engine, tol in (("reference", 1e-3), ("compiled", 1e-2)):
+        spec = CampaignSpec(case="case2", controller="proposed", plant="multibody", seed=5, samples=1, engine=engine)
+        r = evaluate_index(spec, 0)
+        assert r["vdot_agreement"]["p99_abs"] <= tol * r["vdot_scale"], engine
 
 
 def test_sample_replays_from_seed_and_index():
@@ -201,3 +203,17 @@ def test_campaign_report_falsification_and_replay(tmp_path):
     if c["objective"] == "max_vdot":
         assert again["max_vdot"] == pytest.approx(c["max_vdot"], rel=1e-6)
     assert not list(tmp_path.glob(".*"))
+
+
+def test_compiled_and_reference_engines_agree_on_each_sample():
+    """The campaign's multibody rollouts on the compiled loop equal the pin.aba loop's: same
+    status and reason, same barrier margins (V_dot is sampled at 200 Hz vs 1 kHz, so its maximum
+    may differ; the value at common instants does not)."""
+    res = {}
+    for engine in ("reference", "compiled"):
+        spec = CampaignSpec(case="case2", controller="proposed", plant="multibody", seed=0, samples=3, engine=engine)
+        res[engine] = run_serial(spec)
+    for a, b in zip(res["reference"], res["compiled"]):
+        assert a["status"] == b["status"] and a["reason"] == b["reason"]
+        assert a["barrier_min_margin"] == pytest.approx(b["barrier_min_margin"], abs=1e-9)
+        assert a["V0"] == pytest.approx(b["V0"], rel=1e-9)

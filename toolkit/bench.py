@@ -95,9 +95,10 @@ def bench_verify(design_samples: int = 64, multibody_samples: int = 8) -> dict[s
     from verification.campaign import CampaignSpec, connect, context, run_dask, run_serial
 
     res: dict[str, float] = {}
-    for plant, n in (("design", design_samples), ("multibody", multibody_samples)):
-        spec = CampaignSpec(case="case2", controller="proposed", plant=plant, seed=0, samples=n)
-        spec_dt = 0.005 if plant == "design" else 0.001
+    for plant, n, engine in (("design", design_samples, "compiled"), ("multibody", multibody_samples, "reference"),
+                             ("multibody_compiled", 4 * multibody_samples, "compiled")):
+        spec = CampaignSpec(case="case2", controller="proposed", plant=plant.split("_")[0], seed=0, samples=n, engine=engine)
+        spec_dt = 0.005 if plant != "multibody" else 0.001
         context(spec)  # build once, outside the timing (as a worker does once)
         run_serial(spec, indices=[0])
         t0 = time.perf_counter()
@@ -129,8 +130,8 @@ def bench_verify(design_samples: int = 64, multibody_samples: int = 8) -> dict[s
 def main(args) -> int:
     if args.what == "verify":
         res = bench_verify()
-        print("verification rollouts of 20 s (Case 2, proposed), per minute:")
-        for plant in ("design", "multibody"):
+        print("verification rollouts of 20 s (Case 2, proposed), per minute (multibody: the pin.aba loop; multibody_compiled: toolkit.compiled):")
+        for plant in ("design", "multibody", "multibody_compiled"):
             print(f"  {plant:<9} serial {res[plant + '_serial_rollouts_per_min']:8.0f}   LocalCluster (2 workers) "
                   f"{res[plant + '_localcluster_rollouts_per_min']:8.0f}   ratio {res[plant + '_localcluster_over_serial']:.2f}   "
                   f"(cluster start {res[plant + '_cluster_start_s']:.1f} s; mean simulated {res[plant + '_mean_simulated_s']:.1f} s)")

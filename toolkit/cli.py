@@ -168,7 +168,8 @@ def cmd_verify(args) -> int:
     if samples <= 0:
         raise QuadloadError(f"--samples = {samples} is out of range: must be > 0")
     spec = CampaignSpec(case=args.case, controller=args.controller, plant=args.plant, seed=seed, samples=samples,
-                        overrides=tuple(args.overrides), timeout_s=args.timeout, gains=tuple(str(Path(g).resolve()) for g in args.gains))
+                        overrides=tuple(args.overrides), timeout_s=args.timeout, gains=tuple(str(Path(g).resolve()) for g in args.gains),
+                        engine=args.engine)
     spec.validate()
     if args.replay or args.replay_index is not None:
         res = replay(spec, index=None if args.replay else _int_arg("replay-index", args.replay_index), scenario_file=args.replay)
@@ -312,6 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output directory (report.json, report.html, counterexamples/)")
     p.add_argument("--scheduler", default="local", help="'serial', 'local' (a Dask LocalCluster, default) or tcp://HOST:PORT")
     p.add_argument("--timeout", type=float, default=120.0, help="per-sample wall-time limit [s]")
+    p.add_argument("--engine", default="compiled", choices=["compiled", "reference"],
+                   help="multibody plant: the compiled loop (V_dot at each control step, default) or the pin.aba loop (every plant step)")
     p.add_argument("--falsify-budget", type=int, default=None, help="rollouts per falsification search (0: none)")
     p.add_argument("--replay", default=None, help="re-run a counterexample scenario file instead of a campaign")
     p.add_argument("--replay-index", default=None, help="re-run sample INDEX of the campaign (seed, index)")

@@ -47,10 +47,13 @@ class CampaignSpec:
     timeout_s: float = 120.0
     law_copy: str | None = None  # name of a planted fault (tests): see verification.faults
     gains: tuple[str, ...] = ()  # gains overlay files, applied before the overrides
+    engine: str = "compiled"  # multibody plant: "compiled" (toolkit.compiled) or "reference" (the pin.aba loop)
 
     def validate(self) -> None:
         if self.plant not in sampling.PLANTS:
             raise QuadloadError(f"plant '{self.plant}' is unknown; valid: {', '.join(sampling.PLANTS)}")
+        if self.engine not in ("compiled", "reference"):
+            raise QuadloadError(f"engine '{self.engine}' is unknown; valid: compiled, reference")
         if self.controller not in CONTROLLERS_WITH_V:
             raise QuadloadError(f"controller '{self.controller}' has no Lyapunov candidate to verify; valid: {', '.join(CONTROLLERS_WITH_V)}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
@@ -121,6 +124,8 @@ def rollout_sample(spec: CampaignSpec, ctx: _Context, sample: sampling.Sample, d
         else:
             rollout = ctx.design_rollout
         return rollout(x0, ctx.controller.z0, p_design)
+    if spec.engine == "compiled":
+        return _compiled_multibody(spec, ctx, sample)
     sc = sampling.sample_scenario(ctx.scenario, sample, ctx.box.duration_s)
     true_system = system_for(sc)
     # the controller knows only the nominal plant: it is built from the nominal scenario
@@ -140,6 +145,35 @@ def rollout_sample(spec: CampaignSpec, ctx: _Context, sample: sampling.Sample, d
                        margins=margins, margin_names=constraints.MULTIBODY_CONSTRAINTS,
                        states=design_state_from_obs(traj.obs), z=traj.signals.get("L_hat", np.zeros(traj.t.size))[:, None],
                        status=traj.status.value, reason=traj.reason, trajectory=traj)
+
+
+def _compiled_multibody(spec: CampaignSpec, ctx: _Context, sample: sampling.Sample):
+    """The multibody rollout on the compiled loop (same answers as the pin.aba loop to 1e-8):
+    the controller built for the nominal plant, the sample's parameters as runtime inputs, V and
+    V_dot evaluated inside the compiled Function at every control step."""
+    from toolkit.compiled import rollout
+    from verification import constraints
+    from verification.rollout import RolloutData, vdot_monitor
+
+    if "monitor" not in ctx.vdot_cache:
+        ctx.vdot_cache["monitor"] = vdot_monitor(ctx.controller, ctx.system)
+    nominal = sampling.Sample(**{**sample.__dict__, "plant": {}})
+    sc = sampling.sample_scenario(ctx.scenario, nominal, ctx.box.duration_s)
+    ro = rollout(sc, ctx.controller, plant_params=sample.plant or None, monitors=(ctx.vdot_cache["monitor"],))
+    traj = ro.trajectory
+    V, vdot = ro.monitors["lyapunov[0]"], ro.monitors["lyapunov[1]"]
+    t = ro.monitor_t
+    truth = sc.plant.with_overrides(sample.plant) if sample.plant else sc.plant
+    margins = multibody_margins(traj, sc.task.k_c, truth.thrust_max, ctx.controller)
+    from toolkit.state import design_state_from_obs
+
+    states = design_state_from_obs(traj.obs)
+    _, _, every = sc.rates.steps()
+    at_ctl = np.minimum(np.arange(t.size) * every, traj.t.size - 1)  # V's grid: the control steps
+    return RolloutData(t=t, V=V, vdot=vdot, vdot_gap=step_gap(t, V, vdot), margins=margins,
+                       margin_names=constraints.MULTIBODY_CONSTRAINTS, states=states[at_ctl],
+                       z=traj.signals.get("L_hat", np.zeros(traj.t.size))[at_ctl][:, None],
+                       status=traj.status.value, reason=traj.reason, trajectory=traj, margin_t=traj.t, margin_states=states)
 
 
 def _disturbance_mask(t: np.ndarray, sample: sampling.Sample) -> np.ndarray:
@@ -167,7 +201,9 @@ def summarise(data, tol: float, pushed: np.ndarray) -> dict:
     if pos_idx.size > REGION_POINTS:
         pos_idx = pos_idx[np.linspace(0, pos_idx.size - 1, REGION_POINTS).astype(int)]
     all_idx = np.linspace(0, n - 1, min(n, REGION_POINTS)).astype(int) if n else np.zeros(0, int)
-    worst = constraints.worst(data.margins, data.margin_names, data.t, data.states, constraints.DESIGN_LABELS)
+    mt = data.t if data.margin_t is None else data.margin_t
+    ms = data.states if data.margin_states is None else data.margin_states
+    worst = constraints.worst(data.margins, data.margin_names, mt, ms, constraints.DESIGN_LABELS)
     return {
         "status": data.status,
         "reason": data.reason,

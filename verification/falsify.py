@@ -34,7 +34,8 @@ def objective_value(spec: CampaignSpec, u: np.ndarray, objective: str) -> tuple[
         return -float(vd[k]), {"max_vdot": float(vd[k]), "t_s": float(data.t[k]), "status": data.status}
     m = data.margins[:, :3].min(axis=1)
     k = int(np.argmin(m))
-    return float(m[k]), {"min_barrier_margin": float(m[k]), "t_s": float(data.t[k]), "status": data.status}
+    mt = data.t if data.margin_t is None else data.margin_t
+    return float(m[k]), {"min_barrier_margin": float(m[k]), "t_s": float(mt[k]), "status": data.status}
 
 
 def falsify(spec: CampaignSpec, starts: Sequence[Sequence[float]], objective: str, budget: int, tol: float) -> list[dict]:

@@ -54,6 +54,8 @@ class RolloutData:
     status: str
     reason: str
     trajectory: object = None  # the multibody Trajectory (None for the design plant)
+    margin_t: np.ndarray | None = None  # time base of margins if it differs from t (None: t)
+    margin_states: np.ndarray | None = None  # states on margin_t (None: states)
 
 
 def step_gap(t: np.ndarray, V: np.ndarray, vdot: np.ndarray) -> np.ndarray:
@@ -207,6 +209,39 @@ class MultibodyVdot:
             z, zdot = np.tile(self.z0, (n, 1)), np.zeros((n, self.nz))
         V, vdot = self._maps[n](traj.state.T, traj.rotor_command.T, dq.T, dp.T, z.T.reshape(self.nz, n), zdot.T.reshape(self.nz, n))
         return np.asarray(V).ravel(), np.asarray(vdot).ravel()
+
+
+def vdot_monitor(controller, system) -> ca.Function:
+    """A monitor for the compiled loop, ``(y, y_dot, z, p_ctl, plant_p) -> (V, V_dot)`` at each
+    control step: s from the observation map, s_dot = (d obs / d y) y_dot with the law's z_dot,
+    V with the plant's true masses (``plant_p``, :data:`toolkit.plant.RUNTIME_PLANT`)."""
+    from toolkit.plant import RUNTIME_PLANT
+
+    lyap, p_v = lyapunov_params(controller, system.params)
+    tw = system.twin
+    ny = system.model.layout.state.size
+    nz = controller.z0.size
+    y, y_dot = ca.SX.sym("y", ny), ca.SX.sym("y_dot", ny)
+    z, p_ctl = ca.SX.sym("z", nz), ca.SX.sym("p_ctl", controller.p.size)
+    plant_p = ca.SX.sym("plant_p", RUNTIME_PLANT.size)
+    obs = tw.observe(y)
+    obs_dot = ca.jacobian(obs, y) @ y_dot
+    _, z_dot = controller.law(obs, z, p_ctl)
+
+    def design_of(o):
+        return ca.vertcat(o[OBS.R_b], o[OBS.alpha], o[OBS.beta], o[OBS.R_b_dot], o[OBS.alpha_dot], o[OBS.beta_dot])
+
+    pv = ca.SX(ca.DM(p_v))
+    if controller.name in ("proposed", "energy"):
+        pv[ENERGY_P.M] = plant_p[RUNTIME_PLANT.quad_mass]
+        pv[ENERGY_P.m] = plant_p[RUNTIME_PLANT.payload_mass]
+    if controller.name == "energy":
+        z_dot = ca.SX.zeros(nz)  # L_hat fixed
+    s = ca.vertcat(design_of(obs), obs[OBS.L], z)
+    s_dot = ca.vertcat(design_of(obs_dot), obs_dot[OBS.L], z_dot)
+    # V_dot = grad V . s_dot, s_dot from the plant
+    vdot = lyap.grad(s, pv) @ s_dot
+    return ca.Function("lyapunov", [y, y_dot, z, p_ctl, plant_p], [ca.vertcat(lyap.V(s, pv), vdot)])
 
 
 def interpolated_controller_state(logged: np.ndarray, t: np.ndarray, every: int, z0: float) -> tuple[np.ndarray, np.ndarray]:
