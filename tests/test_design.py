@@ -71,3 +71,69 @@ def test_bad_design_tables(override, message):
 
     with pytest.raises(QuadloadError, match=message):
         design_spec(load_scenario("case1", [override]), "proposed")
+
+
+SHORT = ['design.scenarios=["case1"]', "design.perturbations=0", "design.duration_s=2"]
+
+
+def test_rollout_gradient_matches_central_differences():
+    """d J / d theta through the rollouts by CasADi's AD against central differences of the same
+    rollout cost, at three seeded gain vectors: 1e-5 relative."""
+    from toolkit.design.gradient import GradientObjective
+    from toolkit.design.objective import Objective
+    from toolkit.design.spec import design_spec
+
+    sc = load_scenario("case1", SHORT)
+    spec = design_spec(sc, "proposed")
+    go = GradientObjective(Objective(sc, spec), compile=False)
+    th = ca.MX.sym("th", spec.size)
+    grad = ca.Function("grad", [th], [ca.gradient(go.cost(th), th)])
+    lo, hi = spec.bounds()
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        theta = spec.start() + 0.1 * rng.uniform(-1, 1, spec.size) * (hi - lo) * 0.05
+        theta = np.clip(theta, lo, hi)
+        g = np.asarray(grad(theta)).ravel()
+        for k in rng.choice(spec.size, 4, replace=False):
+            h = 1e-6 * max(1.0, abs(theta[k]))
+            e = np.zeros(spec.size)
+            e[k] = h
+            fd = (float(go.cost(theta + e)) - float(go.cost(theta - e))) / (2 * h)
+            assert abs(g[k] - fd) <= 1e-5 * max(abs(fd), 1e-3 * np.abs(g).max()), (k, g[k], fd)
+
+
+def test_tuned_gains_improve_and_hold_on_the_reference_plant(tmp_path):
+    """Tuning (gradient-based, a small budget) lowers the objective from the paper's gains and
+    every constraint holds when re-simulated on the pin.aba loop; the overlay works with --gains."""
+    from toolkit.design.tune import tune, write_outputs
+
+    rec = tune("case1", "proposed", SHORT[:2] + ["design.duration_s=6", "design.max_iter=8"], log=lambda s: None)
+    assert rec["improved"] and rec["feasible"]
+    assert rec["tuned"]["J"] < rec["start"]["J"]
+    assert min(rec["reference_recheck"]["constraints"].values()) >= 0
+    overlay, _ = write_outputs(rec, tmp_path)
+    sc = load_scenario("case1", gains=[overlay])
+    assert sc.tables["controller"]["k_b"] == pytest.approx(rec["tuned"]["gains"]["controller"]["k_b"])
+
+
+def test_derivative_free_tuning_of_the_lqr():
+    from toolkit.design.tune import tune
+
+    rec = tune("case2", "lqr", ['design.scenarios=["case2"]', "design.perturbations=0", "design.duration_s=4",
+                                "design.generations=2", "design.popsize=2"], log=lambda s: None)
+    assert rec["solvers"][-1]["method"] == "differential_evolution"
+    assert rec["solvers"][-1]["evaluations"] > 10
+    assert rec["tuned"]["J"] <= rec["start"]["J"]
+
+
+def test_infeasible_constraints_are_reported_with_the_closest_point(tmp_path):
+    """Case 2 releases the payload at 22.5 deg: a 1 deg swing bound cannot hold for any gains."""
+    from toolkit.design.tune import tune, write_outputs
+
+    rec = tune("case2", "lqr", ['design.scenarios=["case2"]', "design.perturbations=0", "design.duration_s=2",
+                                "design.generations=1", "design.popsize=1", "design.max_swing_deg=1"], log=lambda s: None)
+    assert not rec["feasible"]
+    with pytest.raises(QuadloadError, match="no lqr gains within the bounds satisfy every constraint: the closest point found violates 'swing'"):
+        write_outputs(rec, tmp_path)
+    assert (tmp_path / "design_lqr.infeasible.json").is_file()
+    assert not (tmp_path / "lqr.toml").exists()

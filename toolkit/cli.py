@@ -145,7 +145,7 @@ def cmd_reproduce(args) -> int:
             raise QuadloadError(f"unknown controller '{n}'; valid: {', '.join(valid)}")
     out = Path(args.out)
     print(f"quadload reproduce: cases 1-3 x {', '.join(names)} on the multibody plant -> {out}")
-    tables = reproduce(out, names, args.overrides, gains=args.gains)
+    tables = reproduce(out, names, args.overrides, gains=args.gains, tuned=Path(args.tuned) if args.tuned else None)
     held = sum(c["holds"] for c in tables["claims"])
     print(f"the paper's claims: {held} of {len(tables['claims'])} hold in this run (see {out / 'tables.md'})")
     print(f"wrote {out / 'index.html'}, tables.md, tables.json, figures/ ({tables['wall_time_s']:.1f} s)")
@@ -268,6 +268,60 @@ def _view_load(args):
     return runs, k_c, f"{scenario}: {' vs '.join(r[0] for r in runs)}"
 
 
+def cmd_design(args) -> int:
+    from toolkit.design.tune import tune, write_outputs
+
+    out = Path(args.out)
+    if not args.pareto and args.controller is None:
+        raise QuadloadError("design needs --controller NAME (or --pareto)")
+    budget = [] if args.budget is None else [f"design.max_iter={args.budget}", f"design.generations={max(1, args.budget // 3)}"]
+    if args.pareto:
+        names = [n.strip() for n in (args.controllers or "proposed,energy,pid,lqr").split(",") if n.strip()]
+        try:
+            weights = [float(w) for w in args.weights.split(",")]
+        except ValueError:
+            raise QuadloadError(f"--weights '{args.weights}' must be comma-separated numbers") from None
+        design_sweep(args.case, names, weights, out, list(args.overrides) + budget, args.gains, args.method)
+        return 0
+    rec = tune(args.case, args.controller, list(args.overrides) + budget, args.gains, args.method)
+    overlay, record = write_outputs(rec, out)
+    print(f"{args.controller}: objective {rec['start']['J']:.5g} -> {rec['tuned']['J']:.5g} "
+          f"(pin.aba re-check {rec['reference_recheck']['J']:.5g}); every constraint holds; {rec['wall_s']:.0f} s")
+    print(f"wrote {overlay} (use: --gains {overlay}) and {record}")
+    return 0
+
+
+def design_sweep(case: str, names, weights, out: Path, overrides, gains=(), method=None, log=print) -> dict:
+    """Tune every controller for each swing weight; the table's own weight's result is also the
+    controller's tuned overlay (``out/<controller>.toml``); fronts.png / fronts.json from all."""
+    from toolkit.design.pareto import measure, write_fronts
+    from toolkit.design.tune import tune, write_outputs
+    from toolkit.scenario import load_scenario
+
+    if any(w < 0 for w in weights):
+        raise QuadloadError(f"--weights {weights}: every swing weight must be >= 0")
+    base = load_scenario(case, overrides)
+    default_w = float(base.tables["design"]["w_swing"])
+    cases = list(base.tables["design"]["scenarios"])
+    points, tuned = {}, {}
+    for name in names:
+        pts = [{"label": "paper gains", **measure(cases, name, None, overrides)}]
+        for w in weights:
+            rec = tune(case, name, list(overrides) + [f"design.w_swing={w}"], gains, method, log=lambda s: log("  " + s))
+            try:
+                overlay, _ = write_outputs(rec, out / "pareto" / f"{name}-w{w:g}")
+                if w == default_w:
+                    tuned[name], _ = write_outputs(rec, out)
+            except QuadloadError as exc:
+                log(f"  {name}, w_swing = {w:g}: {exc}")
+                continue
+            pts.append({"label": f"w_swing={w:g}", "w_swing": w, "overlay": str(overlay), **measure(cases, name, overlay, overrides)})
+        points[name] = pts
+    fig = write_fronts(points, out)
+    log(f"wrote {fig} and {out / 'fronts.json'}; tuned overlays: {', '.join(str(p) for p in tuned.values()) or 'none'}")
+    return {"points": points, "tuned": tuned}
+
+
 def cmd_bench(args) -> int:
     if args.what == "nmpc":
         from toolkit.bench_nmpc import main as bench_nmpc_main
@@ -302,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a value in every case, e.g. --set controller.k_f=0.05,0.05,0.1")
     p.add_argument("--gains", action="append", default=[], metavar="FILE", help="gains overlay applied to every case (repeatable)")
+    p.add_argument("--tuned", default=None, metavar="DIR", help="a 'quadload design' output directory: adds a tuned run per controller found there, and its fronts")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("verify", help="sampling campaign: barrier invariance and V_dot, falsification, certificate, report")
@@ -343,6 +398,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait-s", dest="wait_s", type=float, default=30.0,
                    help="before playing, wait up to this long for a browser to connect (0: play at once)")
     p.set_defaults(func=cmd_view)
+
+    p = sub.add_parser("design", help="tune a controller's gains on the [design] objective (or sweep Pareto fronts)")
+    _add_scenario_args(p, case_default="case1")
+    p.add_argument("--controller", default=None, help="the controller to tune: proposed, energy, pid or lqr")
+    p.add_argument("--out", required=True, help="output directory (<controller>.toml overlay, design_<controller>.json)")
+    p.add_argument("--method", default=None, choices=["ipopt", "de"], help="default: ipopt where gradients exist, else de")
+    p.add_argument("--budget", type=int, default=None, help="IPOPT iterations (differential evolution gets a third as generations)")
+    p.add_argument("--pareto", action="store_true", help="sweep the swing weight and write fronts.png / fronts.json")
+    p.add_argument("--controllers", default=None, help="with --pareto: comma-separated controllers (default: all four)")
+    p.add_argument("--weights", default="0.1,1,10", help="with --pareto: swing weights to sweep (w_position = 1)")
+    p.set_defaults(func=cmd_design)
 
     p = sub.add_parser("demo", help="the main job (what 'make demo' runs)")
     p.add_argument("--out", default="out/demo")

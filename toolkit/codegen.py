@@ -89,7 +89,7 @@ def compile_cached(functions: Sequence[ca.Function], stem: str, compiler: str | 
     if not cached:
         problem = _build(src, lib, compiler)
         if problem is not None:
-            _warn_once(f"cannot compile the NMPC's generated C ({problem}); running it uncompiled (slower)")
+            _warn_once(f"cannot compile the generated C of {stem} ({problem}); running it uncompiled (slower)")
             return [_uncompiled(f) for f in functions], CompileInfo(False, False, time.perf_counter() - t0, None, key, problem)
     out = [ca.external(f.name(), str(lib)) for f in functions]
     return out, CompileInfo(True, cached, time.perf_counter() - t0, lib, key)

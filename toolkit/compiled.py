@@ -257,6 +257,7 @@ class CompiledLoop:
         self.twin = twin
         period = {flag: self._period(twin, system.inner_loop, law, domain_margin, disturbed=flag) for flag in (False, True)}
         self.period = ca.Function.conditional("period", [period[False]], period[True])
+        self.period_free = period[False]  # the disturbance-free period (differentiable MX; used by toolkit.design)
         acc = self.period.mapaccum("chunk_acc", self.chunk_periods, [1, 2], [0, 1])
         self.chunk = self._chunk(acc)
         self.build_s = time.perf_counter() - t0

@@ -23,7 +23,6 @@ from toolkit.simulate import atomic_write, save_trajectory
 
 PAPER_TABLES = SCENARIO_DIR.parent / "paper" / "tables.toml"
 CASES = ("case1", "case2", "case3")
-PAPER_COLUMNS = {"lqr": "LQR", "energy": "Nonlinear antiswing [27]", "proposed": "Proposed"}
 
 GAIN_SOURCES = {
     "proposed": "Table 1 (k_b, k_h, k_d, lambda); k_f is not in the paper: critically damped position modes near hover (examples/derive_kf.py); L_hat(0) = 0.9 m.",
@@ -48,23 +47,34 @@ def _load_paper() -> dict:
 
 
 def reproduce(out: Path, controllers: Sequence[str], overrides: Sequence[str] = (),
-              log: Callable[[str], None] = print, animations: bool = True, gains: Sequence[str] = ()) -> dict:
-    """Run every case with every controller and write the report; returns tables.json's content."""
+              log: Callable[[str], None] = print, animations: bool = True, gains: Sequence[str] = (),
+              tuned: Path | None = None) -> dict:
+    """Run every case with every controller and write the report; returns tables.json's content.
+
+    ``tuned``: a directory of ``quadload design`` outputs; each ``<controller>.toml`` found there
+    adds a '<controller>-tuned' run beside the paper-gains one, and its ``fronts.png`` is shown."""
     out = Path(out)
+    runs = [(name, name, list(gains)) for name in controllers]
+    if tuned is not None:
+        for name in controllers:
+            overlay = Path(tuned) / f"{name}.toml"
+            if overlay.is_file():
+                runs.append((f"{name}-tuned", name, list(gains) + [str(overlay)]))
+    labels = [r[0] for r in runs]
     results: dict[str, dict[str, dict]] = {}
     all_figs: list[tuple[str, Path]] = []
     anims: dict[str, str] = {}
     t_start = time.perf_counter()
     first_fig = {"case1": 3, "case2": 9}
     for case in CASES:
-        scenario = load_scenario(case, overrides, gains=gains)
-        system = system_for(scenario)
-        hover = scenario.plant.total_mass * scenario.plant.gravity
         trajs = {}
         results[case] = {}
-        for name in controllers:
+        for name, controller, run_gains in runs:
+            scenario = load_scenario(case, overrides, gains=run_gains)
+            system = system_for(scenario)
+            hover = scenario.plant.total_mass * scenario.plant.gravity
             t0 = time.perf_counter()
-            traj = run_scenario(scenario, name, system)
+            traj = run_scenario(scenario, controller, system)
             wall = time.perf_counter() - t0
             m = metrics.compute(traj, scenario.task.k_c, hover)
             m["wall_time_s"] = wall
@@ -76,7 +86,7 @@ def reproduce(out: Path, controllers: Sequence[str], overrides: Sequence[str] = 
             results[case][name] = m
             trajs[name] = traj
             st = m["settling_time_s"]["all"]
-            log(f"  {case:<6} {name:<9} {m['status']:<20} settle {('%.2f s' % st) if st is not None else 'never':>8}  "
+            log(f"  {case:<6} {name:<15} {m['status']:<20} settle {('%.2f s' % st) if st is not None else 'never':>8}  "
                 f"peak swing {max(m['peak_swing_deg'].values()):5.1f} deg  margin {m['min_barrier_margin']:+.3f} m  ({wall:.1f} s)")
         if case in first_fig:
             all_figs += figures.case_figures(case, trajs, scenario.task.set_point, out / "figures", first_fig[case])
@@ -84,22 +94,36 @@ def reproduce(out: Path, controllers: Sequence[str], overrides: Sequence[str] = 
             t_d = scenario.disturbances[0].start_s if scenario.disturbances else None
             all_figs += figures.robustness_figures(case, trajs, scenario.task.set_point, out / "figures", t_d)
         if animations:
-            anim = _write_comparison_animation(trajs, scenario, out / case / "animation.html")
-            if anim is not None:
-                anims[case] = str(anim.relative_to(out))
+            for kind, group in (("", {k: v for k, v in trajs.items() if not k.endswith("-tuned")}),
+                                ("-tuned", {k: v for k, v in trajs.items() if k.endswith("-tuned")})):
+                if group:
+                    anim = _write_comparison_animation(group, scenario, out / case / f"animation{kind}.html")
+                    if anim is not None:
+                        anims[case + (" (tuned gains)" if kind else "")] = str(anim.relative_to(out))
     paper = _load_paper()
-    tables = {"paper_source": paper["source"], "controllers": list(controllers), "cases": {}}
+    tables = {"paper_source": paper["source"], "controllers": labels, "cases": {}}
     for case in CASES:
-        tables["cases"][case] = {name: _row(results[case][name]) for name in controllers}
+        tables["cases"][case] = {name: _row(results[case][name]) for name in labels}
         tables["cases"][case]["paper"] = {k: v for k, v in paper.get(case, {}).items()}
     tables["claims"] = check_claims(results)
+    if all(f"{c}-tuned" in labels for c in ("proposed", "lqr", "energy")):
+        tables["claims"] += check_claims(results, suffix="-tuned")
     tables["gains"] = {k: GAIN_SOURCES[k] for k in controllers if k in GAIN_SOURCES}
+    for name, _, run_gains in runs:
+        if name.endswith("-tuned"):
+            tables["gains"][name] = f"tuned by quadload design on one objective and constraint set for every controller: {run_gains[-1]}"
+    if tuned is not None and (Path(tuned) / "fronts.png").is_file():
+        import shutil
+
+        (out / "figures").mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(Path(tuned) / "fronts.png", out / "figures" / "fronts.png")
+        all_figs.append(("Pareto fronts of every controller (quadload design --pareto)", out / "figures" / "fronts.png"))
     tables["deviations"] = DEVIATIONS
     tables["wall_time_s"] = time.perf_counter() - t_start
-    md = render_markdown(tables, controllers)
+    md = render_markdown(tables, labels)
     atomic_write(out / "tables.json", lambda tmp: tmp.write_text(json.dumps(tables, indent=2, default=float) + "\n"))
     atomic_write(out / "tables.md", lambda tmp: tmp.write_text(md))
-    page = render_html(tables, controllers, all_figs, anims, out)
+    page = render_html(tables, labels, all_figs, anims, out)
     atomic_write(out / "index.html", lambda tmp: tmp.write_text(page))
     return tables
 
@@ -132,18 +156,21 @@ def _better(a, b) -> bool | None:
     return a < b
 
 
-def check_claims(results: dict) -> list[dict]:
-    """The paper's qualitative claims (Sections 4.1-4.3), each checked against this run."""
+def check_claims(results: dict, suffix: str = "") -> list[dict]:
+    """The paper's qualitative claims (Sections 4.1-4.3), each checked against this run
+    (``suffix`` '-tuned': the same claims between the tuned controllers)."""
     claims = []
-    others = [c for c in ("lqr", "energy") if c in results.get("case1", {})]
-    if "proposed" not in results.get("case1", {}) or not others:
+    me = "proposed" + suffix
+    others = [c + suffix for c in ("lqr", "energy") if c + suffix in results.get("case1", {})]
+    if me not in results.get("case1", {}) or not others:
         return claims
+    tag = " [tuned gains]" if suffix else ""
 
     def claim(text, case, metric, get):
-        ours = {name: get(results[case][name]) for name in ["proposed"] + others}
-        verdicts = [_better(ours["proposed"], ours[o]) for o in others]
+        ours = {name: get(results[case][name]) for name in [me] + others}
+        verdicts = [_better(ours[me], ours[o]) for o in others]
         holds = all(v is True for v in verdicts)
-        claims.append({"claim": text, "case": case, "metric": metric, "values": ours, "holds": holds})
+        claims.append({"claim": text + tag, "case": case, "metric": metric, "values": ours, "holds": holds})
 
     for case, table in (("case1", "Table 3/4"), ("case2", "Table 6/7")):
         claim(f"{case}: the proposed controller settles its position faster than LQR and the nonlinear antiswing controller ({table})",
@@ -156,9 +183,9 @@ def check_claims(results: dict) -> list[dict]:
         claim("case3: the proposed controller recovers from the disturbance faster (Section 4.3)", "case3",
               "after_disturbance.recovery_time_s", lambda m: m.get("after_disturbance", {}).get("recovery_time_s"))
     for case in results:
-        m = results[case]["proposed"]
-        claims.append({"claim": f"{case}: the barrier holds for the proposed controller (|R_b,i| < k_c,i throughout)", "case": case,
-                       "metric": "min_barrier_margin [m]", "values": {"proposed": m["min_barrier_margin"]},
+        m = results[case][me]
+        claims.append({"claim": f"{case}: the barrier holds for the proposed controller (|R_b,i| < k_c,i throughout){tag}", "case": case,
+                       "metric": "min_barrier_margin [m]", "values": {me: m["min_barrier_margin"]},
                        "holds": m["min_barrier_margin"] > 0 and m["status"] == "finished"})
     return claims
 
@@ -186,7 +213,7 @@ def render_markdown(tables: dict, controllers: Sequence[str]) -> str:
                   "| controller | status | settling time [s] (paper) | peak x [m] (paper) | peak y [m] (paper) | peak z [m] (paper) | min barrier margin [m] | rotor saturation |",
                   "|---|---|---|---|---|---|---|---|"]
         for name in controllers:
-            r, p = rows[name], paper.get(name, {})
+            r, p = rows[name], paper.get(name, {})  # tuned rows find no paper numbers: '-'
             pk = p.get("peak", {})
             lines.append(f"| {name} | {r['status']} | {_fmt(r['settling_time_s']['all'])} ({_p(p.get('settling_time_s'))}) | "
                          + " | ".join(f"{_fmt(r['peak'][a])} ({_p(pk.get(a))})" for a in "xyz")

@@ -104,7 +104,8 @@ def set_key(raw: dict, key: str, value, source: str = "--set") -> None:
             old = table[part]
             if isinstance(old, dict):
                 raise QuadloadError(f"scenario key '{key}' ({source}) is a table; set one of its keys: {', '.join(sorted(old))}")
-            if isinstance(old, list) and isinstance(value, list) and len(old) != len(value):
+            numeric = isinstance(old, list) and all(isinstance(v, (int, float)) for v in old)
+            if numeric and isinstance(value, list) and len(old) != len(value):
                 raise QuadloadError(f"scenario key '{key}' ({source}) needs {len(old)} values, got {len(value)}")
             table[part] = value
         else:

@@ -63,6 +63,7 @@ def gradient_tune(cost: ca.Function, g: ca.Function | None, theta0: np.ndarray, 
     counts = {"f": 0, "grad": 0}
     nlp = {"x": u, "f": f, "g": gg}
     opts = {"ipopt.max_iter": int(max_iter), "ipopt.tol": tol, "ipopt.print_level": print_level, "print_time": False,
+            "ipopt.sb": "yes", "show_eval_warnings": False,
             "ipopt.hessian_approximation": "limited-memory", "ipopt.acceptable_tol": 1e-5, "ipopt.acceptable_iter": 5}
     solver = ca.nlpsol("design_ipopt", "ipopt", nlp, opts)
     t0 = time.perf_counter()
@@ -113,3 +114,56 @@ def de_tune(evaluate: Callable[[np.ndarray], tuple[float, np.ndarray]], theta0: 
     return TuneResult(theta=th, cost=float(c), constraints=np.asarray(gv, float), feasible=bool(gv.size == 0 or gv.min() >= -1e-9),
                       method="differential_evolution", iterations=int(res.nit), evaluations=count[0], gradient_evaluations=0,
                       wall_s=wall, message=str(res.message), history=history)
+
+
+def merit(cost: float, g: np.ndarray, weight: float = 1e4) -> float:
+    """Cost plus a large exact penalty on constraint violation (for accepting steps)."""
+    return float(cost + weight * np.sum(np.maximum(0.0, -np.asarray(g))))
+
+
+def gradient_trust_region(cost: ca.Function, g: ca.Function, exact: Callable[[np.ndarray], tuple[float, np.ndarray]],
+                          theta0: np.ndarray, lb: np.ndarray, ub: np.ndarray, max_iter: int = 30, radius: float = 0.15,
+                          inner_iter: int = 6, scale: np.ndarray | None = None, log=None) -> TuneResult:
+    """IPOPT inside a box around the current point, a few iterations at a time; a step is kept
+    only if the exact re-evaluation (compiled rollouts, true constraints) improves the merit.
+    Large IPOPT steps on a rollout cost can reach gains whose rollout diverges (NaN gradients);
+    the box keeps the steps where the surrogate is trustworthy and shrinks when it is not."""
+    t0 = time.perf_counter()
+    theta = np.asarray(theta0, float).copy()
+    J, gv = exact(theta)
+    best = merit(J, gv)
+    its = evals = grads = 0
+    history = [(0, float(J), float(max(0.0, -gv.min())))]
+    message = "iteration budget used"
+    while its < max_iter:
+        lo = np.maximum(lb, theta - radius * (ub - lb))
+        hi = np.minimum(ub, theta + radius * (ub - lb))
+        try:
+            res = gradient_tune(cost, g, theta, lo, hi, max_iter=min(inner_iter, max_iter - its), scale=scale)
+            its += max(1, res.iterations)
+            evals += res.evaluations
+            grads += res.gradient_evaluations
+            ok = np.all(np.isfinite(res.theta))
+        except RuntimeError:
+            its += 1
+            ok = False
+        if ok:
+            Jn, gn = exact(res.theta)
+            evals += 1
+            m = merit(Jn, gn)
+            ok = np.isfinite(m) and m < best - 1e-9 * abs(best)
+        if ok:
+            theta, J, gv, best = res.theta, Jn, gn, m
+            history.append((evals, float(J), float(max(0.0, -gv.min()))))
+            if log:
+                log(f"    step kept: J = {J:.5g}, worst constraint {gv.min():+.3g}, radius {radius:.3g}")
+        else:
+            radius *= 0.5
+            if log:
+                log(f"    step rejected: radius -> {radius:.3g}")
+            if radius < 1e-3:
+                message = "trust region collapsed (no further improving step)"
+                break
+    return TuneResult(theta=theta, cost=float(J), constraints=np.asarray(gv, float), feasible=bool(gv.min() >= 0),
+                      method="ipopt (trust region)", iterations=its, evaluations=evals, gradient_evaluations=grads,
+                      wall_s=time.perf_counter() - t0, message=message, history=history)

@@ -18,7 +18,7 @@ from toolkit.errors import QuadloadError
 WEIGHTS = ("w_position", "w_swing", "w_effort")
 CONSTRAINT_KEYS = ("min_barrier_margin", "max_swing_deg", "max_tilt_deg", "rotor_margin", "stability_margin")
 OTHER_KEYS = ("scenarios", "perturbations", "perturbation_seed", "payload_mass", "cable_length", "cable_stiffness",
-              "duration_s", "max_iter", "popsize")
+              "duration_s", "max_iter", "generations", "popsize")
 TABLE_OF = {"proposed": "controller", "energy": "controller", "pid": "pid", "lqr": "lqr", "nmpc": "nmpc"}
 ATTITUDE = ("attitude_k_p", "attitude_k_d")
 
@@ -44,6 +44,7 @@ class DesignSpec:
     weights: dict
     constraints: dict
     max_iter: int
+    generations: int
     popsize: int
     variables: tuple[Variable, ...]
 
@@ -162,6 +163,7 @@ def design_spec(scenario, controller: str) -> DesignSpec:
         controller=controller, scenarios=tuple(scen), perturbations=_number(t, "perturbations", 0, integer=True),
         perturbation_seed=_number(t, "perturbation_seed", 0, integer=True), ranges=ranges,
         duration_s=_number(t, "duration_s", 0.0, strict_low=True), weights=weights, constraints=constraints,
-        max_iter=_number(t, "max_iter", 1, integer=True), popsize=_number(t, "popsize", 1, integer=True),
+        max_iter=_number(t, "max_iter", 1, integer=True), generations=_number(t, "generations", 1, integer=True),
+        popsize=_number(t, "popsize", 1, integer=True),
         variables=tuple(variables),
     )
