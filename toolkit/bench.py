@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from toolkit.buffers import bind
+
 REPEATS = 5
 
 
@@ -54,12 +56,8 @@ def bench_plant(seconds: float = 30.0) -> dict[str, float]:
     out_buf = np.zeros(lay.state.size)
     y_in = np.zeros(lay.state.size)
     zero3 = np.zeros(3)
-    buf, ev = twin.step.buffer()
-    buf.set_arg(0, memoryview(y_in))
-    buf.set_arg(1, memoryview(cmd))
-    buf.set_arg(2, memoryview(zero3))
-    buf.set_arg(3, memoryview(zero3))
-    buf.set_res(0, memoryview(out_buf))
+    keep: list = []
+    ev = bind(twin.step, [y_in, cmd, zero3, zero3], [out_buf], keep)
 
     def twin_buffered(y):
         y_in[:] = y

@@ -98,25 +98,31 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """The main job: a plant sanity check, the reproduction of the paper's Cases 1-3, and two
-    small verification campaigns (design model and multibody plant)."""
+    """The main job: a plant sanity check; every controller tuned on one objective (a small
+    budget) with its Pareto front; the reproduction of the paper's Cases 1-3 with the paper's and
+    the tuned gains; two small verification campaigns (design model and multibody plant)."""
     from toolkit.report import reproduce
     from verification.campaign import CampaignSpec
     from verification.verify import run_verification
 
     out = Path(args.out)
-    print("quadload demo (1/3): the plant alone, rotors off and at open-loop hover thrust (scenario 'swing')")
+    names = args.controllers.split(",") if args.controllers else _closed_loop_names()
+    print("quadload demo (1/4): the plant alone, rotors off and at open-loop hover thrust (scenario 'swing')")
     for controller in ("uncontrolled", "hover"):
         m = simulate_to(out / "plant" / controller, "swing", controller, [])
         print("  " + _summary_line(controller, m))
-    print("quadload demo (2/3): the paper's Cases 1-3, every controller, multibody plant")
-    tables = reproduce(out / "reproduce", args.controllers.split(",") if args.controllers else _closed_loop_names(), [],
-                       log=lambda s: print(s))
+    tunable = [n for n in names if n in ("proposed", "energy", "pid", "lqr")]
+    print(f"quadload demo (2/4): {', '.join(tunable)} tuned on one objective (budget {args.design_budget}), swing weights 0.2, 1, 5")
+    design_sweep("case1", tunable, [0.2, 1.0, 5.0], out / "design",
+                 [f"design.max_iter={args.design_budget}", f"design.generations={max(1, args.design_budget // 3)}"],
+                 log=lambda s: print("  " + s))
+    print("quadload demo (3/4): the paper's Cases 1-3, every controller with the paper's and the tuned gains, multibody plant")
+    tables = reproduce(out / "reproduce", names, [], log=lambda s: print(s), tuned=out / "design")
     held = sum(c["holds"] for c in tables["claims"])
     print(f"  the paper's claims: {held} of {len(tables['claims'])} hold in this run")
-    print("quadload demo (3/3): verification of the paper's controller, Case 2, Table 1 gains")
+    print("quadload demo (4/4): verification of the paper's controller, Case 2, Table 1 gains")
     reports = []
-    for plant, samples, budget in (("design", 64, 30), ("multibody", 12, 3)):
+    for plant, samples, budget in (("design", 64, 30), ("multibody", 64, 6)):
         spec = CampaignSpec(case="case2", controller="proposed", plant=plant, seed=0, samples=samples)
         rep = run_verification(spec, out / "verify" / plant, scheduler="local", falsify_budget=budget, log=lambda s: None)
         lyap, bar = rep["lyapunov"], rep["barrier"]
@@ -413,6 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job (what 'make demo' runs)")
     p.add_argument("--out", default="out/demo")
     p.add_argument("--controllers", default=None, help="comma-separated subset (default: all)")
+    p.add_argument("--design-budget", type=int, default=6, help="IPOPT iterations per tuning (differential evolution: a third, as generations)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("controllers", help="list the controllers")

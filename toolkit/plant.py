@@ -36,6 +36,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.integrate import solve_ivp
 
+from toolkit.buffers import bind as bind_buffers
 from toolkit.model import N_ROTORS, QuadPayloadModel
 from toolkit.params import PlantParams
 from toolkit.state import OBS, Layout
@@ -204,13 +205,7 @@ class MultibodyPlant:
         self._keep = []
 
         def bind(fn, args, results):
-            buf, ev = fn.buffer()
-            for i, arr in enumerate(args):
-                buf.set_arg(i, memoryview(arr))
-            for i, arr in enumerate(results):
-                buf.set_res(i, memoryview(arr))
-            self._keep.append(buf)
-            return ev
+            return bind_buffers(fn, args, results, self._keep)
 
         g = self.glue
         first_q, first_v = self._y_in[:nq], self._y_in[nq:nq + nv]

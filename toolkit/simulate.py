@@ -23,6 +23,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from toolkit.buffers import bind
 from toolkit.errors import QuadloadError
 from toolkit.inner_loop import INNER_OUT
 from toolkit.model import N_ROTORS, PlantLayout, load_model
@@ -435,21 +436,11 @@ def simulate(
     F_buf, psi_buf, inner_buf = np.zeros(3), np.array([float(yaw_d)]), np.zeros(n_in)
     u_buf = inner_buf[:N_ROTORS]
     gains_buf = np.asarray(inner_gains, dtype=float).copy()
-    keep = []
-
-    def bind(fn, args, results):
-        buf, ev = fn.buffer()
-        for k, arr in enumerate(args):
-            buf.set_arg(k, memoryview(arr))
-        for k, arr in enumerate(results):
-            buf.set_res(k, memoryview(arr))
-        keep.append(buf)
-        return ev
-
-    observe = bind(system.twin.observe, [y_buf], [obs_buf])
-    inner = bind(system.inner_loop, [obs_buf, F_buf, psi_buf, gains_buf], [u_buf, inner_buf[N_ROTORS:]])
-    tension = bind(system.twin.tension, [y_buf], [extra[0:1]])
-    payload = bind(system.twin.payload, [y_buf], [extra[1:4], extra[4:7]])
+    keep: list = []
+    observe = bind(system.twin.observe, [y_buf], [obs_buf], keep)
+    inner = bind(system.inner_loop, [obs_buf, F_buf, psi_buf, gains_buf], [u_buf, inner_buf[N_ROTORS:]], keep)
+    tension = bind(system.twin.tension, [y_buf], [extra[0:1]], keep)
+    payload = bind(system.twin.payload, [y_buf], [extra[1:4], extra[4:7]], keep)
 
     # per-step disturbance forces (None when there is none)
     d_quad = [None] * n

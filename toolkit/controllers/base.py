@@ -15,6 +15,7 @@ from collections.abc import Callable, Sequence
 import casadi as ca
 import numpy as np
 
+from toolkit.buffers import bind
 from toolkit.errors import QuadloadError
 from toolkit.simulate import ControllerStop, ExitStatus
 
@@ -61,13 +62,8 @@ class CasadiLawController:
         # buffers: one law evaluation costs about 0.3 us of call overhead
         self._obs, self._z = np.zeros(law.size1_in(0)), self.z0.copy()
         self._F, self._zdot = np.zeros(3), np.zeros(max(nz, 0))
-        buf, self._eval = law.buffer()
-        buf.set_arg(0, memoryview(self._obs))
-        buf.set_arg(1, memoryview(self._z))
-        buf.set_arg(2, memoryview(self.p))
-        buf.set_res(0, memoryview(self._F))
-        buf.set_res(1, memoryview(self._zdot))
-        self._buf = buf
+        self._keep: list = []
+        self._eval = bind(law, [self._obs, self._z, self.p], [self._F, self._zdot], self._keep)
 
     def reset(self) -> None:
         self._z[:] = self.z0
