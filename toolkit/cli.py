@@ -112,9 +112,11 @@ def cmd_demo(args) -> int:
         m = simulate_to(out / "plant" / controller, "swing", controller, [])
         print("  " + _summary_line(controller, m))
     tunable = [n for n in names if n in ("proposed", "energy", "pid", "lqr")]
-    print(f"quadload demo (2/4): {', '.join(tunable)} tuned on one objective (budget {args.design_budget}), swing weights 0.2, 1, 5")
+    print(f"quadload demo (2/4): {', '.join(tunable)} tuned on one objective (budget {args.design_budget}, 15 s rollouts), swing weights 0.2, 1, 5")
+    # the demo's budget: a short horizon and one perturbed plant per case (quadload design runs the full table)
     design_sweep("case1", tunable, [0.2, 1.0, 5.0], out / "design",
-                 [f"design.max_iter={args.design_budget}", f"design.generations={max(1, args.design_budget // 3)}"],
+                 [f"design.max_iter={args.design_budget}", f"design.generations={max(1, args.design_budget // 4)}",
+                  "design.perturbations=1", "design.duration_s=15"],
                  log=lambda s: print("  " + s))
     print("quadload demo (3/4): the paper's Cases 1-3, every controller with the paper's and the tuned gains, multibody plant")
     tables = reproduce(out / "reproduce", names, [], log=lambda s: print(s), tuned=out / "design")
@@ -419,7 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job (what 'make demo' runs)")
     p.add_argument("--out", default="out/demo")
     p.add_argument("--controllers", default=None, help="comma-separated subset (default: all)")
-    p.add_argument("--design-budget", type=int, default=6, help="IPOPT iterations per tuning (differential evolution: a third, as generations)")
+    p.add_argument("--design-budget", type=int, default=12, help="IPOPT iterations per tuning (differential evolution: a quarter, as generations)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("controllers", help="list the controllers")
