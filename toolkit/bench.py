@@ -125,7 +125,58 @@ def bench_verify(design_samples: int = 64, multibody_samples: int = 8) -> dict[s
     return res
 
 
+def bench_design(controller: str = "proposed", repeats: int = 5) -> dict[str, float]:
+    """Evaluations per second of the design objective (Cases 1 and 2, two perturbed plants each,
+    20 s rollouts): the exact cost on the compiled rollouts, the surrogate cost alone, and the
+    surrogate with its gradient (the compiled C of the CasADi graph). Medians of ``repeats``."""
+    import casadi as ca
+
+    from toolkit.design.gradient import GradientObjective
+    from toolkit.design.objective import Objective
+    from toolkit.design.spec import design_spec
+    from toolkit.scenario import load_scenario
+
+    sc = load_scenario("case1")
+    spec = design_spec(sc, controller)
+    obj = Objective(sc, spec)
+    theta = spec.start()
+    obj.evaluate(theta)
+    t0 = time.perf_counter()
+    go = GradientObjective(obj)
+    build = time.perf_counter() - t0
+    th = ca.MX.sym("th", spec.size)
+    with_grad = ca.Function("J_grad", [th], [go.fg(th)[0], ca.gradient(go.fg(th)[0], th)])
+    with_grad(theta)
+
+    def med(fn):
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        return statistics.median(times)
+
+    exact = med(lambda: obj.evaluate(theta))
+    surrogate = med(lambda: go.fg(theta))
+    gradient = med(lambda: with_grad(theta))
+    return {
+        "controller": controller, "rollouts_per_evaluation": len(obj.cases), "rollout_s": spec.duration_s,
+        "exact_evaluations_per_s": 1.0 / exact, "surrogate_evaluations_per_s": 1.0 / surrogate,
+        "gradient_evaluations_per_s": 1.0 / gradient, "gradient_over_cost_time": gradient / surrogate,
+        "build_and_compile_s": build, "compiled": bool(go.compile_info and go.compile_info.compiled),
+        "compile_cached": bool(go.compile_info and go.compile_info.cached),
+    }
+
+
 def main(args) -> int:
+    if args.what == "design":
+        res = bench_design()
+        print(f"design objective of '{res['controller']}': {res['rollouts_per_evaluation']} rollouts of {res['rollout_s']:g} s per evaluation")
+        print(f"  exact (compiled rollouts, all constraints): {res['exact_evaluations_per_s']:.2f} evaluations/s")
+        print(f"  surrogate cost (compiled CasADi graph):     {res['surrogate_evaluations_per_s']:.2f} evaluations/s")
+        print(f"  surrogate cost with its gradient:            {res['gradient_evaluations_per_s']:.2f} evaluations/s "
+              f"({res['gradient_over_cost_time']:.1f}x the cost alone)")
+        print(f"  build (+ compile unless cached): {res['build_and_compile_s']:.1f} s (cached: {res['compile_cached']})")
     if args.what == "verify":
         res = bench_verify()
         print("verification rollouts of 20 s (Case 2, proposed), per minute (multibody: the pin.aba loop; multibody_compiled: toolkit.compiled):")

@@ -431,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=lambda a: print("\n".join(__import__("toolkit.scenario", fromlist=["x"]).available_cases())) or 0)
 
     p = sub.add_parser("bench", help="benchmarks (plant, verify, nmpc, compiled)")
-    p.add_argument("what", nargs="?", default="plant", choices=["plant", "verify", "nmpc", "compiled"])
+    p.add_argument("what", nargs="?", default="plant", choices=["plant", "verify", "nmpc", "compiled", "design"])
     p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file (merged into it if it exists)")
     p.add_argument("--seconds", type=float, default=30.0, help="simulated time per measurement [s] (nmpc: the Case 1 run)")
     g = p.add_argument_group("compiled")
