@@ -69,17 +69,21 @@ class GradientObjective:
             elif loop is not loops[0]:
                 raise QuadloadError("design: the cases need different compiled loops (rates or fixed plant parameters differ)")
             c0, _, _ = _controller_constants(case, spec, theta0, loop)
-            # c is affine in theta: columns from unit steps, then checked at a random point
+            # c is affine in theta: columns from unit steps, then checked at a random point;
+            # infinite entries (unbounded controller states) do not move
+            fin = np.isfinite(c0)
             Gk = np.zeros((c0.size, n))
             for k in range(n):
                 step = np.zeros(n)
                 step[k] = 1e-3 * max(1.0, abs(theta0[k]))
                 ck, _, _ = _controller_constants(case, spec, theta0 + step, loop)
-                Gk[:, k] = (ck - c0) / step[k]
+                if np.any(ck[~fin] != c0[~fin]):
+                    raise QuadloadError(f"design: gain {spec.labels()[k]} moves an unbounded entry of the loop constants")
+                Gk[fin, k] = (ck[fin] - c0[fin]) / step[k]
             lo, hi = spec.bounds()
             probe = lo + (hi - lo) * np.random.default_rng(1).uniform(size=n)
             cp, _, _ = _controller_constants(case, spec, probe, loop)
-            err = np.abs(cp - (c0 + Gk @ (probe - theta0))).max()
+            err = np.abs(cp[fin] - (c0[fin] + Gk[fin] @ (probe - theta0))).max()
             self.build_checks.append(float(err))
             if err > 1e-6 * max(1.0, np.abs(cp).max()):
                 raise QuadloadError(f"design: the {spec.controller} law's parameters are not affine in its gains "
