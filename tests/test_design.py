@@ -76,7 +76,8 @@ def test_bad_design_tables(override, message):
 SHORT = ['design.scenarios=["case1"]', "design.perturbations=0", "design.duration_s=2"]
 
 
-def test_rollout_gradient_matches_central_differences():
+@pytest.mark.parametrize("controller", ["proposed", "pid"])
+def test_rollout_gradient_matches_central_differences(controller):
     """d J / d theta through the rollouts by CasADi's AD against central differences of the same
     rollout cost, at three seeded gain vectors: 1e-5 relative."""
     from toolkit.design.gradient import GradientObjective
@@ -84,7 +85,7 @@ def test_rollout_gradient_matches_central_differences():
     from toolkit.design.spec import design_spec
 
     sc = load_scenario("case1", SHORT)
-    spec = design_spec(sc, "proposed")
+    spec = design_spec(sc, controller)
     go = GradientObjective(Objective(sc, spec), compile=False)
     th = ca.MX.sym("th", spec.size)
     grad = ca.Function("grad", [th], [ca.gradient(go.cost(th), th)])
