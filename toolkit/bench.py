@@ -145,7 +145,7 @@ def bench_design(controller: str = "proposed", repeats: int = 5) -> dict[str, fl
     go = GradientObjective(obj)
     build = time.perf_counter() - t0
     th = ca.MX.sym("th", spec.size)
-    with_grad = ca.Function("J_grad", [th], [go.fg(th)[0], ca.gradient(go.fg(th)[0], th)])
+    with_grad = ca.Function("J_grad", [th], [go.cost(th), ca.gradient(go.cost(th), th)])
     with_grad(theta)
 
     def med(fn):

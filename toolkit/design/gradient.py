@@ -94,41 +94,45 @@ class GradientObjective:
             y0s.append(sc0.initial_state(system.model.layout) if not case.plant else _initial_state(sc0, params, system))
             z0s.append(ctl0.z0)
             tasks.append(np.concatenate([sc0.task.set_point, sc0.task.k_c, [params.total_mass * params.gravity]]))
+        weights = ca.MX.sym("weights", 3)
         loop, system, ctl0 = loops
         rollout = self._rollout_function(loop, system, spec)
         nc = len(cs)
         mapped = rollout.map(nc, "thread", max(1, threads)) if threads > 1 else rollout.map(nc)
         theta = ca.MX.sym("theta", n)
         C = ca.horzcat(*[ca.DM(c0) + ca.DM(Gk) @ (theta - ca.DM(theta0)) for c0, Gk in zip(cs, G)])
-        J_cases, G_cases = mapped(ca.DM(np.array(y0s).T), ca.DM(np.array(z0s).T).reshape((ctl0.z0.size, nc)), C, ca.DM(np.array(tasks).T))
+        T = ca.vertcat(ca.DM(np.array(tasks).T), ca.repmat(weights, 1, nc))
+        J_cases, G_cases = mapped(ca.DM(np.array(y0s).T), ca.DM(np.array(z0s).T).reshape((ctl0.z0.size, nc)), C, T)
         J = ca.sum2(J_cases)
         worst = [_ks_min(G_cases[k, :], KS_RHO[name]) for k, name in enumerate(KS_RHO)]
         m = spec.constraints
         g = ca.vertcat(worst[0] - m["min_barrier_margin"], m["max_swing_deg"] + worst[1], m["max_tilt_deg"] + worst[2],
                        worst[3] - m["rotor_margin"])
         self.constraint_names = ("barrier_margin", "swing", "tilt", "rotor")
-        fg = ca.Function(f"design_{spec.controller}", [theta], [J, g], ["theta"], ["J", "g"])
+        # the weights are an input: one compiled artifact serves a whole Pareto sweep
+        fg = ca.Function(f"design_{spec.controller}", [theta, weights], [J, g], ["theta", "weights"], ["J", "g"])
         self.compile_info = None
         if compile:
             (fg_c, _), info = compile_cached([fg, fg.jacobian()], f"design_{spec.controller}")
             self.compile_info = info
             fg = fg_c
-        self.fg = fg
-        self.cost = ca.Function("design_cost", [theta], [fg(theta)[0]])
-        self.constraints = ca.Function("design_constraints", [theta], [fg(theta)[1]])
+        w = ca.DM([spec.weights["w_position"], spec.weights["w_swing"], spec.weights["w_effort"]])
+        self.fg = ca.Function("design_fg", [theta], list(fg(theta, w)), ["theta"], ["J", "g"])
+        self.cost = ca.Function("design_cost", [theta], [fg(theta, w)[0]])
+        self.constraints = ca.Function("design_constraints", [theta], [fg(theta, w)[1]])
 
     @staticmethod
     def _rollout_function(loop, system, spec) -> ca.Function:
         """One rollout: (y0, z0, c, task = (R_d, k_c, hover force)) -> (J, soft worsts of the
         barrier margin, -swing, -tilt and the rotor margin over time)."""
-        w = spec.weights
         P, dt = loop.P, loop.dt
         N = int(round(spec.duration_s / (P * dt)))
         y, z, cc, tk = ca.MX.sym("y", loop.ny), ca.MX.sym("z", loop.nz), ca.MX.sym("c", loop.C.size), ca.MX.sym("t")
-        task = ca.MX.sym("task", 7)
+        task = ca.MX.sym("task", 10)  # R_d, k_c, hover force, weights (position, swing, effort)
         out = loop.period_free(y, z, cc, ca.MX.zeros(6, P))
         y_end, z_end, O, S, F = out[0], out[1], out[3], out[5], out[7]
         sp, k_c, hover = task[0:3], task[3:6], task[6]
+        w_pos, w_swing, w_eff = task[7], task[8], task[9]
         t_sub = tk + dt * ca.DM(np.arange(P)).T  # times of the period's plant steps
 
         def sabs(x):
@@ -138,7 +142,7 @@ class GradientObjective:
         pos = ca.sqrt(ca.sum1(e**2) + EPS_ABS**2)
         swing = sabs(O[OBS.alpha, :]) + sabs(O[OBS.beta, :])
         dF = F - ca.vertcat(0, 0, hover)
-        stage = dt * ca.sum2(w["w_position"] * t_sub * pos + w["w_swing"] * t_sub * swing) + w["w_effort"] * P * dt * ca.sumsqr(dF)
+        stage = dt * ca.sum2(w_pos * t_sub * pos + w_swing * t_sub * swing) + w_eff * P * dt * ca.sumsqr(dF)
         barrier = ca.mmin(ca.repmat(k_c, 1, P) - sabs(O[OBS.R_b, :]))
         sw = ca.mmax(ca.vertcat(sabs(O[OBS.alpha, :]), sabs(O[OBS.beta, :]))) * 180 / math.pi
         tilt = ca.mmax(ca.vertcat(sabs(O[OBS.euler.start, :]), sabs(O[OBS.euler.start + 1, :]))) * 180 / math.pi
@@ -146,7 +150,7 @@ class GradientObjective:
         rotor = ca.fmin(ca.mmin(demand), system.params.thrust_max - ca.mmax(demand))
         step = ca.Function("design_period", [y, z, cc, tk, task], [y_end, z_end, ca.vertcat(stage, barrier, -sw, -tilt, rotor)])
         roll = step.mapaccum("design_rollout", N, [0, 1], [0, 1])
-        y0, z0, c, tsk = ca.MX.sym("y0", loop.ny), ca.MX.sym("z0", loop.nz), ca.MX.sym("c", loop.C.size), ca.MX.sym("task", 7)
+        y0, z0, c, tsk = ca.MX.sym("y0", loop.ny), ca.MX.sym("z0", loop.nz), ca.MX.sym("c", loop.C.size), ca.MX.sym("task", 10)
         res = roll(y0, z0, ca.repmat(c, 1, N), ca.DM(np.arange(N) * P * dt).T, ca.repmat(tsk, 1, N))
         M = res[2]
         soft = ca.vertcat(*[_ks_min(M[k, :], KS_RHO[name]) for k, name in zip((1, 2, 3, 4), KS_RHO)])

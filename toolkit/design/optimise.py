@@ -158,10 +158,10 @@ def gradient_trust_region(cost: ca.Function, g: ca.Function, exact: Callable[[np
             if log:
                 log(f"    step kept: J = {J:.5g}, worst constraint {gv.min():+.3g}, radius {radius:.3g}")
         else:
-            radius *= 0.5
+            radius *= 0.25
             if log:
                 log(f"    step rejected: radius -> {radius:.3g}")
-            if radius < 1e-3:
+            if radius < 0.01:
                 message = "trust region collapsed (no further improving step)"
                 break
     return TuneResult(theta=theta, cost=float(J), constraints=np.asarray(gv, float), feasible=bool(gv.min() >= 0),
