@@ -177,14 +177,14 @@ def check_claims(results: dict, suffix: str = "") -> list[dict]:
               case, "settling_time_s.all", lambda m: m["settling_time_s"]["all"])
         claim(f"{case}: the proposed controller settles the swing faster ({table})", case, "swing_settling_time_s.all",
               lambda m: m["swing_settling_time_s"]["all"])
-        claim(f"{case}: the proposed controller has the smallest peak swing ({table})", case, "max peak |alpha|, |beta| [deg]",
+        claim(f"{case}: the proposed controller has the smallest peak swing ({table})", case, "max peak abs(alpha), abs(beta) [deg]",
               lambda m: max(m["swing_overshoot_deg" if case == "case2" else "peak_swing_deg"].values()))
     if "case3" in results:
         claim("case3: the proposed controller recovers from the disturbance faster (Section 4.3)", "case3",
               "after_disturbance.recovery_time_s", lambda m: m.get("after_disturbance", {}).get("recovery_time_s"))
     for case in results:
         m = results[case][me]
-        claims.append({"claim": f"{case}: the barrier holds for the proposed controller (|R_b,i| < k_c,i throughout){tag}", "case": case,
+        claims.append({"claim": f"{case}: the barrier holds for the proposed controller (abs(R_b,i) < k_c,i throughout){tag}", "case": case,
                        "metric": "min_barrier_margin [m]", "values": {me: m["min_barrier_margin"]},
                        "holds": m["min_barrier_margin"] > 0 and m["status"] == "finished"})
     return claims
