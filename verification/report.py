@@ -101,14 +101,20 @@ def write_report(out: Path, header: dict, agg: dict, certificate: dict | None, c
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     report = {**header, **agg, "certificate": certificate, "counterexamples": counterexamples,
-              "per_sample": [{k: r.get(k) for k in ("index", "status", "max_vdot", "positive_count", "barrier_min_margin", "wall_s")}
-                             for r in results]}
+              "per_sample": [{**{k: r.get(k) for k in ("index", "status", "max_vdot", "positive_count", "barrier_min_margin", "wall_s")},
+                              "first_barrier_violation_t_s": _first_violation(r)} for r in results]}
     figs = _figures(out, results, worst)
     text = json.dumps(report, indent=2, default=_default) + "\n"
     atomic_write(out / "report.json", lambda tmp: tmp.write_text(text))
     page = _html(report, figs)
     atomic_write(out / "report.html", lambda tmp: tmp.write_text(page))
     return out / "report.json", out / "report.html"
+
+
+def _first_violation(r: dict):
+    times = [m["first_violation_t_s"] for name, m in r.get("margins", {}).items()
+             if name.startswith("barrier_") and m.get("violated")]
+    return min(times) if times else None
 
 
 def _default(v):
