@@ -85,7 +85,7 @@ def bench_plant(seconds: float = 30.0) -> dict[str, float]:
     return res
 
 
-def bench_verify(design_samples: int = 64, multibody_samples: int = 8) -> dict[str, float]:
+def bench_verify(design_samples: int = 128, multibody_samples: int = 24) -> dict[str, float]:
     """Verification rollouts of 20 s per minute: both plants, serial and on a 2-worker LocalCluster,
     in one run (Case 2, proposed, Table 1 gains, with V, V_dot and margins evaluated). Rollouts that
     stop early (the barrier is left) count by their simulated time, in 20 s units. The cluster's

@@ -259,21 +259,31 @@ def connect(scheduler: str | None, n_workers: int = 2):
         raise QuadloadError(f"cannot reach the Dask scheduler at {scheduler} within 10 s ({type(exc).__name__})") from None
 
 
+def evaluate_indices(spec: CampaignSpec, indices: Sequence[int]) -> list[dict]:
+    """Several samples in one task (amortises the scheduler's per-task cost on short rollouts)."""
+    return [evaluate_index(spec, i) for i in indices]
+
+
 def run_dask(spec: CampaignSpec, client, indices: Sequence[int] | None = None, retries: int = 2,
-             progress: Callable[[int, int], None] | None = None) -> list[dict]:
+             progress: Callable[[int, int], None] | None = None, batch: int | None = None) -> list[dict]:
     """Evaluate on a Dask cluster; a task whose worker dies is retried (Dask reschedules it), and
-    the results equal :func:`run_serial`'s for the same spec (every sample replays from its index)."""
+    the results equal :func:`run_serial`'s for the same spec (every sample replays from its index).
+    Samples go out in batches of ``batch`` (default: about four tasks per worker)."""
     from dask.distributed import as_completed
 
     spec.validate()
     indices = list(range(spec.samples)) if indices is None else list(indices)
-    futures = client.map(evaluate_index, [spec] * len(indices), indices, retries=retries, pure=False)
+    if batch is None:
+        workers = max(1, len(client.scheduler_info().get("workers", {})))
+        batch = max(1, min(16, len(indices) // (4 * workers)))
+    chunks = [indices[k:k + batch] for k in range(0, len(indices), batch)]
+    futures = client.map(evaluate_indices, [spec] * len(chunks), chunks, retries=retries, pure=False)
     results: dict[int, dict] = {}
-    for k, fut in enumerate(as_completed(futures)):
-        res = fut.result()
-        results[res["index"]] = res
+    for fut in as_completed(futures):
+        for res in fut.result():
+            results[res["index"]] = res
         if progress:
-            progress(k + 1, len(indices))
+            progress(len(results), len(indices))
     return [results[i] for i in indices]
 
 
