@@ -199,7 +199,10 @@ class MultibodyPlant:
         nq, nv, ny = self.layout.nq, self.layout.nv, self.layout.state.size
         self._y_in, self._cmd, self._y_next = np.zeros(ny), np.zeros(N_ROTORS), np.zeros(ny)
         self._q, self._v, self._tau = np.zeros(nq), np.zeros(nv), np.zeros(nv)
-        self._a = [np.zeros(nv) for _ in range(4)]
+        # one Data per RK4 stage: pin.aba leaves each stage's acceleration in its Data's ddq, a
+        # live view the glue reads directly (no copy of the returned array)
+        self._stage_data = [self.model.create_data() for _ in range(4)]
+        self._a = [d.ddq for d in self._stage_data]
         # the stage wrench is written straight into the external-force vector pin.aba reads
         self._wrench_view = self._f_quad.vector
         self._keep = []
@@ -245,8 +248,9 @@ class MultibodyPlant:
         ``rotor_cmd`` [N] is held over the step; disturbances are world-frame forces [N] at the
         quad's and the payload's centres of mass, held over the step. ``out`` receives the result.
         """
-        aba, pm, data, fext = pin.aba, self._pm, self._data, self._fext
-        q, v, tau, a = self._q, self._v, self._tau, self._a
+        aba, pm, fext = pin.aba, self._pm, self._fext
+        d1, d2, d3, d4 = self._stage_data
+        q, v, tau = self._q, self._v, self._tau
         stage1, stage2, stage3, stage4 = self._stage
         disturbed = d_quad is not None or d_payload is not None
         self._y_in[:] = y
@@ -254,19 +258,19 @@ class MultibodyPlant:
         stage1()
         if disturbed:
             self._add_disturbance(self._first_q, d_quad, d_payload)
-        a[0][:] = aba(pm, data, self._first_q, self._first_v, tau, fext)
+        aba(pm, d1, self._first_q, self._first_v, tau, fext)
         stage2()
         if disturbed:
             self._add_disturbance(q, d_quad, d_payload)
-        a[1][:] = aba(pm, data, q, v, tau, fext)
+        aba(pm, d2, q, v, tau, fext)
         stage3()
         if disturbed:
             self._add_disturbance(q, d_quad, d_payload)
-        a[2][:] = aba(pm, data, q, v, tau, fext)
+        aba(pm, d3, q, v, tau, fext)
         stage4()
         if disturbed:
             self._add_disturbance(q, d_quad, d_payload)
-        a[3][:] = aba(pm, data, q, v, tau, fext)
+        aba(pm, d4, q, v, tau, fext)
         self._final()
         if disturbed:
             self._f_payload.linear = np.zeros(3)
