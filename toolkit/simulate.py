@@ -527,11 +527,6 @@ def _hold(a: np.ndarray, written: np.ndarray) -> np.ndarray:
     return out
 
 
-def check_stop(obs: np.ndarray, set_point: np.ndarray, limits: Limits, min_len: float) -> tuple[ExitStatus, str] | None:
-    """The first stopping condition an observation meets, or None (what the loop checks each step)."""
-    return _Checker(np.asarray(set_point, dtype=float), limits, min_len)(obs)
-
-
 class _Checker:
     """The stopping conditions, evaluated on an observation with plain floats (it runs every step)."""
 

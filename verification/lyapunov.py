@@ -11,8 +11,9 @@ vector (gains, set point, masses).
 ``energy``: the same with B_i = e_i^2 / 2 and no estimation term (L_hat is fixed).
 ``lqr``: V = (x - x*)^T P (x - x*), P the Riccati solution.
 
-Along any motion, V_dot = grad V . s_dot; :func:`vdot_along` computes it from s_dot supplied by
-a plant (design model or multibody), and :func:`vdot_finite_difference` from samples of V.
+Along any motion, V_dot = grad V . s_dot, with s_dot supplied by a plant (the design model here,
+:func:`vdot_design`; the multibody plant in :mod:`verification.rollout`); the second computation,
+the finite difference of V along the trajectory, is :func:`verification.rollout.step_gap`.
 """
 
 from __future__ import annotations
@@ -130,8 +131,3 @@ def vdot_design(controller, design) -> ca.Function:
     # V_dot = grad V . s_dot
     vdot = lyap.grad(s, ca.DM(p)) @ s_dot
     return ca.Function("vdot_design", [x, z, pd], [lyap.V(s, ca.DM(p)), vdot], ["x", "z", "p_design"], ["V", "V_dot"])
-
-
-def vdot_finite_difference(t: np.ndarray, V: np.ndarray) -> np.ndarray:
-    """Central differences of sampled V (one-sided at the ends)."""
-    return np.gradient(V, t)

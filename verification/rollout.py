@@ -24,7 +24,7 @@ import numpy as np
 
 from toolkit.controllers.energy_blf import ENERGY_P
 from toolkit.design_model import DesignModel
-from toolkit.state import DESIGN, OBS, design_state_from_obs
+from toolkit.state import DESIGN, OBS
 from verification import constraints
 from verification.lyapunov import design_closed_loop, lyapunov_for, obs_from_design
 
@@ -264,7 +264,3 @@ def interpolated_controller_state(logged: np.ndarray, t: np.ndarray, every: int,
 def multibody_margins(traj, k_c, thrust_max, controller):
     L_bounds = (float(controller.z_lower[0]), float(controller.z_upper[0])) if controller.name == "proposed" else None
     return constraints.multibody_margins(traj, k_c, thrust_max, L_bounds)
-
-
-def design_state_of(traj) -> np.ndarray:
-    return design_state_from_obs(traj.obs)
