@@ -91,87 +91,16 @@ def runs(system):
 
 def hue_pixels(img: np.ndarray, rgb, hue_tol_deg: float = 12.0, min_sat: float = 0.5) -> int:
     """Pixels whose hue is within ``hue_tol_deg`` of ``rgb``'s and saturated like a lit surface of it."""
-    px = img.reshape(-1, 3).astype(np.float32) / 255.0
-    hi, lo = px.max(axis=1), px.min(axis=1)
-    px = px[(hi > 0.2) & (hi - lo > min_sat * hi)]  # value and saturation first: few pixels are left
-    hue = rgb_to_hsv(px[None, :, :])[0, :, 0] if px.size else np.zeros(0)
-    target = rgb_to_hsv(np.asarray(rgb, float)[None, None, :])[0, 0, 0]
-    dh = np.abs(hue - target)
-    return int(np.count_nonzero(np.minimum(dh, 1 - dh) * 360 < hue_tol_deg))
-
-
-def distinct_colours(img: np.ndarray) -> int:
-    px = img.reshape(-1, 3).astype(np.int32)
-    return int(np.unique((px[:, 0] << 16) | (px[:, 1] << 8) | px[:, 2]).size)
-
-
-def assert_rendered(browser, body_paths: dict[str, tuple]) -> np.ndarray:
-    """Canvas and WebGL context exist; the screenshot is not uniform; each body's colour shows, and
-    mostly vanishes when that body is hidden (so those pixels are the body's)."""
-    assert browser.evaluate("document.querySelector('#meshcat-pane canvas') !== null")
-    assert browser.evaluate("!viewer.renderer.getContext().isContextLost()")
-    # the legend's swatches and meshcat's axes (green y) would count as the bodies' colours: hide them
-    browser.evaluate("document.getElementById('quadload-overlay').style.display = 'none';"
-                     "viewer.scene_tree.children['Axes'].object.visible = false; viewer.set_dirty(); true")
-    time.sleep(0.1)
-    shot = browser.screenshot()
-    assert shot.shape == (HEIGHT, WIDTH, 3)
-    assert shot.reshape(-1, 3).std(axis=0).max() > 10
-    assert distinct_colours(shot) > 200
-    for path, rgb in body_paths.items():
-        seen = hue_pixels(shot, rgb)
-        browser.evaluate(f"qlShow({path!r}, false)")
-        time.sleep(0.1)  # a few animation frames for the viewer to redraw
-        hidden = hue_pixels(browser.screenshot(), rgb)
-        browser.evaluate(f"qlShow({path!r}, true)")
-        assert seen >= 8 and hidden <= seen / 4, f"{path}: {seen} pixels of its colour, {hidden} when hidden"
-    browser.evaluate("document.getElementById('quadload-overlay').style.display = '';"
-                     "viewer.scene_tree.children['Axes'].object.visible = true; viewer.set_dirty(); true")
-    return shot
-
-
-_RECORDER = """
-window.qlSamples = [];
-window.qlTimer = setInterval(function () {
-  try {
-    var n = viewer.scene_tree;
-    ("meshcat/BASE/quad").split("/").forEach(function (p) { n = n.children[p]; });
-    qlSamples.push([quadloadTime(), [n.object.position.x, n.object.position.y, n.object.position.z]]);
-  } catch (e) { /* the viewer or the scene is not there yet */ }
-}, 40);
-"""
-
-
-def chromium_or_skip() -> str:
-    """chromium's path; on a developer machine without it, skip; in CI (CI=true), fail."""
-    exe = find_chromium()
-    if exe is None:
-        if os.environ.get("CI") == "true":
-            pytest.fail("chromium is not installed; CI must have it (.ci/run installs Debian's chromium)")
-        pytest.skip("chromium is not installed: 'apt-get install chromium' runs the browser tests")
-    return exe
-
-
-@pytest.fixture(scope="module")
-def browser():
-    b = Chromium(chromium_or_skip(), width=WIDTH, height=HEIGHT)
-    yield b
-    b.close()
-
-
-@pytest.fixture(scope="module")
-def runs(system):
-    sc = load_scenario("case1", [f"duration_s={DURATION_S}"])
-    return {name: run_scenario(sc, name, system) for name in ("proposed", "pid")}
-
-
-def hue_pixels(img: np.ndarray, rgb, hue_tol_deg: float = 12.0, min_sat: float = 0.5) -> int:
-    """Pixels whose hue is within ``hue_tol_deg`` of ``rgb``'s and saturated like a lit surface of it."""
     hsv = rgb_to_hsv(img.astype(float) / 255.0)
     target = rgb_to_hsv(np.asarray(rgb, float)[None, None, :])[0, 0, 0]
     dh = np.abs(hsv[..., 0] - target)
     dh = np.minimum(dh, 1 - dh) * 360
     return int(np.count_nonzero((dh < hue_tol_deg) & (hsv[..., 1] > min_sat) & (hsv[..., 2] > 0.2)))
+
+
+def distinct_colours(img: np.ndarray) -> int:
+    px = img.reshape(-1, 3).astype(np.int32)
+    return int(np.unique((px[:, 0] << 16) | (px[:, 1] << 8) | px[:, 2]).size)
 
 
 def assert_rendered(browser, body_paths: dict[str, tuple]) -> np.ndarray:
