@@ -67,6 +67,19 @@ def test_missing_and_malformed_urdf(tmp_path):
         load_model(urdf_path=wrong)
 
 
+def random_dynamics_inputs(rng, pm, cable_index: int):
+    """Seeded (q, v, tau, fext as a 6 x (njoints-1) matrix, and as Pinocchio forces) for ABA checks."""
+    q = rng.uniform(-1.2, 1.2, pm.nq)
+    q[cable_index] = rng.uniform(0.2, 1.5)
+    v, tau = rng.normal(size=pm.nv), rng.normal(size=pm.nv)
+    F = rng.normal(size=(6, pm.njoints - 1))
+    fext = pin.StdVec_Force()
+    fext.append(pin.Force.Zero())
+    for j in range(1, pm.njoints):
+        fext.append(pin.Force(F[:, j - 1]))
+    return q, v, tau, F, fext
+
+
 def test_twin_matches_pinocchio_aba(system, rng):
     """qdd = f(q, v, tau, fext) of the generated twin vs pin.aba at 60 seeded states: <= 1e-9."""
     pm = system.model.pin_model
@@ -74,14 +87,7 @@ def test_twin_matches_pinocchio_aba(system, rng):
     twin = build_twin(pm)
     worst = 0.0
     for _ in range(60):
-        q = rng.uniform(-1.2, 1.2, pm.nq)
-        q[system.model.layout.cable] = rng.uniform(0.2, 1.5)
-        v, tau = rng.normal(size=pm.nv), rng.normal(size=pm.nv)
-        F = rng.normal(size=(6, pm.njoints - 1))
-        fext = pin.StdVec_Force()
-        fext.append(pin.Force.Zero())
-        for j in range(1, pm.njoints):
-            fext.append(pin.Force(F[:, j - 1]))
+        q, v, tau, F, fext = random_dynamics_inputs(rng, pm, system.model.layout.cable)
         ref = pin.aba(pm, data, q, v, tau, fext)
         got = np.asarray(twin.qdd(q, v, tau, F)).ravel()
         worst = max(worst, np.abs(ref - got).max())
@@ -163,14 +169,7 @@ def test_twin_with_inertia_inputs_matches_pinocchio(system, rng):
         for j, inertia in zip(bodies, inertias):
             pm.inertias[j] = inertia
         pi = np.column_stack([inertia.toDynamicParameters() for inertia in inertias])
-        q = rng.uniform(-1.2, 1.2, pm.nq)
-        q[system.model.layout.cable] = rng.uniform(0.2, 1.5)
-        v, tau = rng.normal(size=pm.nv), rng.normal(size=pm.nv)
-        F = rng.normal(size=(6, pm.njoints - 1))
-        fext = pin.StdVec_Force()
-        fext.append(pin.Force.Zero())
-        for j in range(1, pm.njoints):
-            fext.append(pin.Force(F[:, j - 1]))
+        q, v, tau, F, fext = random_dynamics_inputs(rng, pm, system.model.layout.cable)
         ref = pin.aba(pm, pm.createData(), q, v, tau, fext)
         got = np.asarray(twin.qdd(q, v, tau, F, pi)).ravel()
         worst = max(worst, np.abs(ref - got).max())
