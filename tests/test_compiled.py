@@ -12,7 +12,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from toolkit import codegen, compiled
+from toolkit import compiled, errors
 from toolkit.codegen import compile_functions
 from toolkit.compiled import BatchRunner, CompiledLoop, SampleSummaries, disturbance_table, rollout, rollout_batch
 from toolkit.compiled.replay import first_stop, valid_periods
@@ -373,7 +373,7 @@ def test_batch_bad_input():
 # engines, compiler, cache
 
 def test_non_compilable_controller_says_so_and_runs_the_reference(capsys, monkeypatch):
-    monkeypatch.setattr(codegen, "_WARNED", set())
+    monkeypatch.setattr(errors, "_WARNED", set())
     sc = load_scenario("swing", ["duration_s=0.5"])
     r = rollout(sc, "hover")
     assert r.engine == "reference"
@@ -383,7 +383,7 @@ def test_non_compilable_controller_says_so_and_runs_the_reference(capsys, monkey
 
 
 def test_missing_compiler_falls_back_with_one_warning(capsys, monkeypatch, system):
-    monkeypatch.setattr(codegen, "_WARNED", set())
+    monkeypatch.setattr(errors, "_WARNED", set())
     monkeypatch.setenv("CC", "no-such-compiler-quadload")
     sc = load_scenario("case1", ["duration_s=0.5"])
     ctl = make_controller("pid", sc)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from toolkit import laws
+from toolkit import errors, laws
 from toolkit.cli import main
 from toolkit.compiled import rollout
 from toolkit.errors import QuadloadError
@@ -418,13 +418,13 @@ def _smoothstep_peak_acceleration(distance: float, duration: float) -> tuple[flo
 
 
 _PEAK, _WHEN = _smoothstep_peak_acceleration(3.0, 1.0)
-BAD = {
-    "too_close": ("""[task]
+TOO_CLOSE = """[task]
 set_point = [3.0, 0.0, 0.0]
 [reference]
 waypoints = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]
 times_s = [0.0, 1.0]
-""", f"asks a peak horizontal acceleration of {_PEAK:.2f} m/s^2 at t = {_WHEN:.2f} s, between waypoints 0 and 1; the vehicle gives at most"),
+"""
+BAD = {
     "corridor_excludes": ("""[task]
 set_point = [4.0, 0.0, 0.0]
 [reference]
@@ -474,6 +474,22 @@ def test_bad_references_are_one_line_errors(tmp_path, capsys, name):
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and message in lines[0]
     assert not out.exists()  # nothing ran
+
+
+def test_waypoints_closer_than_the_vehicle_can_turn_are_warned_and_run(tmp_path, capsys, monkeypatch):
+    """3 m in 1 s asks more than g tan(max tilt): one warning line with the peak acceleration asked
+    (computed independently from the smoothstep polynomial), and the run goes ahead tilt-limited."""
+    monkeypatch.setattr(errors, "_WARNED", set())
+    path = _scenario_file(tmp_path, TOO_CLOSE, "too_close")
+    out = tmp_path / "out"
+    assert main(["simulate", "--case", str(path), "--controller", "lqr", "--set", "duration_s=2", "--out", str(out)]) in (0, 3)
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("quadload: warning:")]
+    assert len(warnings) == 1
+    assert (f"asks a peak horizontal acceleration of {_PEAK:.2f} m/s^2 at t = {_WHEN:.2f} s, between waypoints 0 and 1; "
+            "the vehicle gives at most") in warnings[0]
+    assert (out / "trajectory.npz").is_file()
+    traj = np.load(out / "trajectory.npz")
+    assert traj["tilt_limited"].any()  # what the warning said would happen
 
 
 def test_verify_on_a_moving_reference_agrees_with_finite_differences(tmp_path):

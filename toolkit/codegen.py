@@ -43,22 +43,13 @@ from pathlib import Path
 import casadi as ca
 
 from toolkit.progress import bar as progress_bar
+from toolkit.errors import warn_once
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CACHE_ENV, COMPILER_ENV, PROGRESS_ENV = "QUADLOAD_CACHE", "QUADLOAD_CC", "QUADLOAD_PROGRESS"
 DEFAULT_CACHE = REPO_ROOT / ".cache" / "quadload"
 CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared")
 CODEGEN_VERSION = "2"  # bump when the way artifacts are built changes (the key then changes with it)
-
-_WARNED: set[str] = set()
-
-
-def warn_once(message: str) -> None:
-    """One line on stderr, ``quadload: warning: <message>``, once per process and message."""
-    if message not in _WARNED:
-        _WARNED.add(message)
-        print(f"quadload: warning: {message}", file=sys.stderr)
-
 
 def show_progress() -> bool:
     """Whether compiles announce themselves: ``$QUADLOAD_PROGRESS`` (1 or 0), else when stderr is

@@ -37,7 +37,8 @@ import threading
 import casadi as ca
 import numpy as np
 
-from toolkit.codegen import compile_functions, symbol_name, warn_once
+from toolkit.codegen import compile_functions, symbol_name
+from toolkit.errors import warn_once
 from toolkit.compiled.native import _BufferCaller, _NativeCaller, _NativeLibrary
 from toolkit.compiled.ode import BAD_START, FINISHED, LEFT_DOMAIN, Dop853
 from toolkit.errors import QuadloadError

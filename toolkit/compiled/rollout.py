@@ -10,7 +10,7 @@ from collections.abc import Mapping, Sequence
 import casadi as ca
 import numpy as np
 
-from toolkit.codegen import warn_once
+from toolkit.errors import warn_once
 from toolkit.compiled.loop import CompiledLoop, _check_monitor, get_loop, monitor_labels
 from toolkit.compiled.replay import Rollout, _meta, _record, _Sample, first_stop
 from toolkit.errors import QuadloadError

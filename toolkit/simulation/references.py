@@ -22,7 +22,7 @@ must lie inside |R_b,i| <= task.k_c,i (the arena: viewers draw it, the set-point
 
 Checks, each one line: the waypoints, times and stops; a corridor that excludes the reference
 (sampled every :data:`CHECK_DT_S`); an initial position outside the first box; and a reference
-that asks more acceleration than the vehicle can give (:func:`acceleration_limit_error`).
+that asks more acceleration than the vehicle can give (:func:`acceleration_limit_warning`, a warning).
 """
 
 from __future__ import annotations
@@ -159,10 +159,12 @@ def check_initial_inside(ref: Reference, position) -> None:
                                 f"{axis} must be in ({lo[i]:g}, {hi[i]:g}) m")
 
 
-def acceleration_limit_error(ref: Reference, params, max_tilt_deg: float) -> str | None:
-    """Why the vehicle cannot fly the reference (None: it can): the peak horizontal acceleration
-    asked against g tan(max tilt) (the inner loop's tilt cap), and the peak thrust asked,
-    (M + m) |g e3 + a_d|, against the rotors' 4 f_max (the payload hanging along g e3 + a_d)."""
+def acceleration_limit_warning(ref: Reference, params, max_tilt_deg: float) -> str | None:
+    """Why the vehicle cannot fly the reference within its limits (None: it can): the peak
+    horizontal acceleration asked against g tan(max tilt) (the inner loop's tilt cap), and the
+    peak thrust asked, (M + m) |g e3 + a_d|, against the rotors' 4 f_max (the payload hanging
+    along g e3 + a_d). A warning, not an error: such a reference still runs (a user may fly it on
+    purpose, to see how each controller copes), with the tilt cap or the rotors saturating."""
     if not ref.moving:
         return None
     g = params.gravity
@@ -182,10 +184,12 @@ def acceleration_limit_error(ref: Reference, params, max_tilt_deg: float) -> str
     if a_h > limit:
         return (f"scenario 'reference' asks a peak horizontal acceleration of {a_h:.2f} m/s^2 at t = {t_h:.2f} s, between "
                 f"waypoints {seg} and {seg + 1}; the vehicle gives at most g tan(inner_loop.max_tilt_deg = {max_tilt_deg:g}) = "
-                f"{limit:.2f} m/s^2: the waypoints are closer than it can turn, give more time (reference.times_s) or space them out")
+                f"{limit:.2f} m/s^2: the waypoints are closer than it can turn (it runs tilt-limited; give more time in "
+                f"reference.times_s or space them out)")
     t_f, thrust, a = peak(lambda a: params.total_mass * np.linalg.norm(a + np.array([0.0, 0.0, g]), axis=1))
     f_max = 4 * params.thrust_max
     if thrust > f_max:
         return (f"scenario 'reference' asks a peak thrust of {thrust:.2f} N (acceleration {np.linalg.norm(a):.2f} m/s^2 at "
-                f"t = {t_f:.2f} s); the rotors give at most 4 rotor.thrust_max = {f_max:.2f} N: give more time (reference.times_s)")
+                f"t = {t_f:.2f} s); the rotors give at most 4 rotor.thrust_max = {f_max:.2f} N (it runs saturated; give more time "
+                f"in reference.times_s)")
     return None

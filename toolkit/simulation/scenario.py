@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.errors import QuadloadError
+from toolkit.errors import QuadloadError, warn_once
 from toolkit.laws import specs, wrappers
 from toolkit.model.params import PlantParams, load_plant_params
 from toolkit.model.reference import Reference
@@ -37,7 +37,7 @@ from toolkit.simulation.overrides import (  # noqa: F401 (re-exported: the scena
     robot_override,
     set_key,
 )
-from toolkit.simulation.references import acceleration_limit_error, check_initial_inside, reference_of
+from toolkit.simulation.references import acceleration_limit_warning, check_initial_inside, reference_of
 from toolkit.simulation.stops import Limits
 from toolkit.validate import MISSING, Choice, Either, Flag, Number, Text, Vector, check_keys, check_table
 
@@ -316,9 +316,9 @@ def scenario_from_mapping(raw: dict, path: Path) -> Scenario:
     reference = reference_of(raw, task.set_point, task.k_c)
     if reference.moving:
         check_initial_inside(reference, initial.quad_position)
-        problem = acceleration_limit_error(reference, plant, inner.max_tilt_deg)
+        problem = acceleration_limit_warning(reference, plant, inner.max_tilt_deg)
         if problem is not None:
-            raise QuadloadError(problem)
+            warn_once(problem)
 
     dist = raw.get("disturbance", [])
     if not isinstance(dist, list):
