@@ -22,14 +22,24 @@ class Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def _add_scenario_args(p: argparse.ArgumentParser, case_default: str | None = None) -> None:
-    p.add_argument("--case", default=case_default, required=case_default is None,
-                   help="scenario name in examples/scenarios (case1, case2, case3, ...) or a .toml path")
+CASE_HELP = "scenario name in examples/scenarios (case1, case2, case3, ...) or a .toml path"
+
+
+def _add_scenario_args(p: argparse.ArgumentParser, case_default: str | None = None, required: bool | None = None,
+                       case_help: str = CASE_HELP, scope: str = "a scenario value") -> None:
+    """``--case`` (required when it has no default, unless ``required`` says otherwise), ``--set``,
+    ``--gains`` and ``--robot``: the arguments every command that builds a scenario shares."""
+    p.add_argument("--case", default=case_default, required=case_default is None if required is None else required, help=case_help)
+    _add_override_args(p, scope)
+    add_robot_arg(p)
+
+
+def _add_override_args(p: argparse.ArgumentParser, scope: str = "a scenario value") -> None:
+    """``--set KEY=VALUE`` and ``--gains FILE`` (both repeatable; the overlays first, then --set)."""
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario value, e.g. --set controller.k_h=3,3,3 (repeatable)")
+                   help=f"override {scope}, e.g. --set controller.k_h=3,3,3 (repeatable)")
     p.add_argument("--gains", action="append", default=[], metavar="FILE",
                    help="a gains overlay (TOML, e.g. from 'quadload design'), applied before --set (repeatable)")
-    add_robot_arg(p)
 
 
 def add_robot_arg(p: argparse.ArgumentParser) -> None:
@@ -71,9 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce", help="the paper's Cases 1-3 with every controller in the paper's setting and on the multibody plant: tables, figures, index.html")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--controllers", default=None, help="comma-separated subset (default: all closed-loop controllers)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a value in every case, e.g. --set controller.k_f=0.05,0.05,0.1")
-    p.add_argument("--gains", action="append", default=[], metavar="FILE", help="gains overlay applied to every case (repeatable)")
+    _add_override_args(p, "a value in every case")
     p.add_argument("--tuned", default=None, metavar="DIR", help="a 'quadload design' output directory: adds a tuned run per controller found there, and its fronts")
     p.add_argument("--engine", default="compiled", choices=["compiled", "reference"],
                    help="compiled: CasADi laws on the compiled loop (the pin.aba loop's trajectories to 1e-8), the NMPC on pin.aba; reference: all on pin.aba")
@@ -99,11 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="A sampling campaign on one controller (--controller) or several on the same samples "
                        "(--controllers A,B,...: each gets its own report and there is one comparison), or the replay of "
                        "one counterexample file (--replay FILE, nothing else needed) or of one sample (--replay-index N).")
-    p.add_argument("--case", default=None, help="scenario name in examples/scenarios or a .toml path (not with --replay)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario value, e.g. --set controller.k_h=3,3,3 (repeatable)")
-    p.add_argument("--gains", action="append", default=[], metavar="FILE",
-                   help="a gains overlay (TOML, e.g. from 'quadload design'), applied before --set (repeatable)")
+    _add_scenario_args(p, required=False, case_help=CASE_HELP + " (not with --replay)")
     p.add_argument("--controller", default=None, help="the controller to verify (see 'quadload controllers'; '<law>+cbf' too)")
     p.add_argument("--controllers", default=None, metavar="A,B,...", help="several controllers on the same samples, side by side")
     p.add_argument("--plant", default="design", choices=["design", "multibody"], help="the proof's setting or the real plant")
@@ -119,7 +123,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--falsify-budget", default=None, help="rollouts per falsification search (an integer >= 0; 0: none; default 60 design, 8 multibody)")
     p.add_argument("--replay", default=None, metavar="FILE", help="re-run a counterexample file (it carries its campaign)")
     p.add_argument("--replay-index", default=None, metavar="N", help="re-run sample N of the campaign given by the other arguments")
-    add_robot_arg(p)
     p.set_defaults(run="toolkit.cli.verify:run")
 
     p = sub.add_parser("robustness", help="robustness maps: a small campaign per grid cell per controller, heatmaps side by side + JSON",
@@ -145,10 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Simulate a scenario (--case with --controller, or --compare for several "
                        "controllers, each quad in its own colour) or load --trajectory files, serve the meshcat "
                        "viewer on 127.0.0.1, print its URL and play in real time. Nothing opens a browser.")
-    p.add_argument("--case", default=None, help="scenario name or .toml path (simulates)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario value (repeatable; with --case)")
-    p.add_argument("--gains", action="append", default=[], metavar="FILE", help="gains overlay (with --case; repeatable)")
+    _add_scenario_args(p, required=False, case_help=CASE_HELP + " (simulates; --set and --gains apply to it)")
     p.add_argument("--controller", default=None, help="controller to simulate (with --case)")
     p.add_argument("--compare", default=None, metavar="A,B,...", help="several controllers side by side (with --case)")
     p.add_argument("--trajectory", action="append", default=[], metavar="FILE",
@@ -163,7 +163,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=30.0, help="frames per second sent to the browser")
     p.add_argument("--wait-s", dest="wait_s", type=float, default=30.0,
                    help="before playing, wait up to this long for a browser to connect (0: play at once)")
-    add_robot_arg(p)
     p.set_defaults(run="toolkit.cli.view:run")
 
     p = sub.add_parser("design", help="tune a controller's gains on the [design] objective (or sweep Pareto fronts)")
