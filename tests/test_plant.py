@@ -261,3 +261,46 @@ def test_two_workspaces_on_one_plant_do_not_interfere(system):
         a = plant.step(da, a, cmd, np.array([0.1, 0.0, 0.0]), None)
         b = plant.step(db, b, cmd, np.array([0.1, 0.0, 0.0]), None)
     assert np.array_equal(a, alone[0]) and np.array_equal(b, alone[1])
+
+
+def _victims(sizes, count: int = 16) -> list[np.ndarray]:
+    """Arrays of the given sizes, allocated now: NumPy hands them any block of their size that
+    was freed before (its small-allocation cache), so a step writing through a pointer into freed
+    memory overwrites one of them."""
+    return [np.full(n, -7.25) for n in sizes for _ in range(count)]
+
+
+def test_a_step_writes_only_into_memory_its_workspace_owns(system):
+    """The glue's CasADi calls write through raw pointers bound at construction: every array they
+    point into must live as long as the workspace. (Found: stage 1's (q, v) sinks were locals of
+    the constructor, freed at its end, and every step overwrote the next NumPy arrays of their size.)"""
+    plant, lay = system.plant, system.model.layout
+    data = plant.create_data()
+    y = plant.hover_state()
+    y[lay.alpha], y[lay.state.v][0] = 0.3, 0.5
+    cmd = y[lay.state.rotor] * 1.05
+    sizes = sorted({lay.nq, lay.nv, lay.state.size, 3, 4, 6})
+    victims = _victims(sizes)
+    for k in range(20):  # plain, pushed and in wind: each path's stage Functions
+        y = plant.step(data, y, cmd, np.array([0.3, 0.0, 0.0]) if k % 3 == 1 else None, None,
+                       wind=np.array([2.0, 0.0, 0.0]) if k % 3 == 2 else None)
+    intact = [bool(np.all(v == -7.25)) for v in victims]
+    assert all(intact), f"{intact.count(False)} arrays allocated after the workspace were overwritten by a step"
+
+
+def test_bound_buffers_keep_their_arrays_alive():
+    """toolkit.buffers.bind keeps every bound array with the buffer: arrays the caller drops are
+    not freed under the call (the call's result still lands in the array it was bound to)."""
+    import casadi as ca
+
+    from toolkit.buffers import bind
+
+    x = ca.SX.sym("x", 9)
+    fn = ca.Function("f", [x], [2 * x, x + 1])
+    keep: list = []
+    call = bind(fn, [np.arange(9.0)], [np.zeros(9), np.zeros(9)], keep)  # the caller keeps no array
+    victims = _victims([9], 64)
+    call()
+    assert all(np.all(v == -7.25) for v in victims)
+    _, (arg,), (twice, plus_one) = keep[0]
+    assert np.array_equal(twice, 2 * arg) and np.array_equal(plus_one, arg + 1)

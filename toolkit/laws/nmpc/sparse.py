@@ -44,6 +44,7 @@ class _Qp:
         ins = [ca.MX.sym(n, conic.sparsity_in(i)) for i, n in enumerate(conic.name_in())]
         self.function = ca.Function(conic.name() + "_call", ins, conic.call(ins), conic.name_in(), conic.name_out())
         self.buffer, self.eval = self.function.buffer()
+        self._bound = (q, r)  # the buffer holds raw pointers into these arrays: they live as long as it does
         for i, name in enumerate(self.function.name_in()):
             if name in q:
                 self.buffer.set_arg(i, memoryview(q[name]))
