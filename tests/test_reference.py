@@ -12,6 +12,7 @@ from scipy.integrate import quad
 
 from toolkit import errors, laws
 from toolkit.cli import main
+from toolkit.codegen import numerics_class
 from toolkit.compiled import rollout
 from toolkit.errors import QuadloadError
 from toolkit.laws import make_controller, spec_of
@@ -27,7 +28,23 @@ from verification import constraints
 from verification.lyapunov import reference_term
 from verification.rollout import multibody_margins
 
-GOLDEN = Path(__file__).parent / "data" / "setpoint_golden.npz"
+GOLDEN_DIR = Path(__file__).parent / "data"
+# Beside a record of this CPU level the comparison is exact to 1e-12 (the issue's bar). Across levels the
+# last bits differ (OpenBLAS, NumPy and BLASFEO pick kernels at run time; LQR's Riccati solve and the
+# NMPC's interior point amplify them): the two records, each of main 1aab807 on its own level, differ by
+# at most 6.1e-9 (nmpc), 2.8e-11 (lqr) and 4e-14 (the rest), so a level without a record is held to 1e-7.
+SAME_LEVEL_TOL, CROSS_LEVEL_TOL = 1e-12, 1e-7
+
+
+def _golden() -> tuple[dict, float]:
+    """This CPU level's record of the set-point runs and its tolerance (another level's record,
+    with the cross-level tolerance, when there is none for this one)."""
+    own = GOLDEN_DIR / f"setpoint_golden-{numerics_class()}.npz"
+    if own.is_file():
+        golden = np.load(own)
+        assert str(golden["numerics"]) == numerics_class()
+        return golden, SAME_LEVEL_TOL
+    return np.load(sorted(GOLDEN_DIR.glob("setpoint_golden-*.npz"))[0]), CROSS_LEVEL_TOL
 WIDE = Corridor(np.full((1, 3), -50.0), np.full((1, 3), 50.0), np.zeros(0))
 W = np.array([[0, 0, 0], [0, 0, 2], [10, 0, 2], [12, 2, 2], [12, 8, 2], [12, 8, 2], [12, 8, 0]], float)
 T = np.array([0, 4, 10.5, 12.5, 17.5, 20.5, 24.5])
@@ -149,16 +166,29 @@ def _record(traj) -> np.ndarray:
     return np.hstack([traj.obs[rows], traj.force_command[rows]])
 
 
+def test_the_set_point_records_of_two_cpu_levels_differ_only_in_the_last_bits():
+    """The records are one run on two machines: equal to the cross-level tolerance (what the test
+    falls back to on a third level), and each names the level it was taken on."""
+    records = {str(np.load(f)["numerics"]): np.load(f) for f in sorted(GOLDEN_DIR.glob("setpoint_golden-*.npz"))}
+    assert set(records) == {"x86_64-v3", "x86_64-v4"}
+    a, b = records.values()
+    assert str(a["commit"]) == str(b["commit"])
+    keys = [k for k in a.files if k.count("/") == 2]
+    assert keys == [k for k in b.files if k.count("/") == 2] and len(keys) == 20
+    assert max(float(np.abs(a[k] - b[k]).max()) for k in keys) < CROSS_LEVEL_TOL
+
+
 @pytest.mark.parametrize("case", ["case1", "case2"])
 @pytest.mark.parametrize("law", ["proposed", "energy", "pid", "lqr"])
 def test_constant_reference_reproduces_the_set_point_runs(case, law):
-    """The runs recorded on main before reference tracking existed (tests/data/setpoint_golden.npz,
-    main c18a83d), on both loops, to 1e-12: the constant reference is fed every control period."""
-    golden = np.load(GOLDEN)
+    """The runs recorded on main before reference tracking existed (tests/data/setpoint_golden-<level>.npz,
+    main c18a83d; retaken at 1aab807 per CPU level), on both loops, to 1e-12: the constant
+    reference is fed every control period."""
+    golden, tol = _golden()
     sc = load_scenario(case, ["duration_s=2"])
     assert not sc.reference.moving
-    np.testing.assert_allclose(_record(run_scenario(sc, law)), golden[f"reference/{case}/{law}"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(_record(rollout(sc, law).trajectory), golden[f"compiled/{case}/{law}"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(_record(run_scenario(sc, law)), golden[f"reference/{case}/{law}"], rtol=0, atol=tol)
+    np.testing.assert_allclose(_record(rollout(sc, law).trajectory), golden[f"compiled/{case}/{law}"], rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize("case", ["case1", "case2"])
@@ -166,9 +196,9 @@ def test_constant_reference_reproduces_the_set_point_runs(case, law):
 def test_constant_reference_reproduces_mains_set_point_runs_of_the_newer_laws(case, law):
     """The same for the laws main added (the CBF filter, whose box is now read from the
     reference's corridor, and the soft NMPC on HPIPM), on the reference loop."""
-    golden = np.load(GOLDEN)
+    golden, tol = _golden()
     sc = load_scenario(case, ["duration_s=2"])
-    np.testing.assert_allclose(_record(run_scenario(sc, law)), golden[f"reference/{case}/{law}"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(_record(run_scenario(sc, law)), golden[f"reference/{case}/{law}"], rtol=0, atol=tol)
 
 
 def _scenario_file(tmp_path, body: str, name: str = "mission") -> Path:

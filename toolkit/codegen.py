@@ -26,9 +26,9 @@ compiled closed loop, the NMPC and the tuning share.
 from __future__ import annotations
 
 import hashlib
-import re
 import os
 import platform
+import re
 import shlex
 import shutil
 import subprocess
@@ -42,8 +42,8 @@ from pathlib import Path
 
 import casadi as ca
 
-from toolkit.progress import bar as progress_bar
 from toolkit.errors import warn_once
+from toolkit.progress import bar as progress_bar
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CACHE_ENV, COMPILER_ENV, PROGRESS_ENV = "QUADLOAD_CACHE", "QUADLOAD_CC", "QUADLOAD_PROGRESS"
@@ -85,6 +85,25 @@ def _compiler_version(cmd: tuple[str, ...]) -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return (out.stdout.strip().splitlines() or ["unknown"])[0]
+
+
+@lru_cache(maxsize=1)
+def numerics_class() -> str:
+    """The x86-64 micro-architecture level of this CPU (``x86_64-v4``: AVX-512; ``-v3``: AVX2 and
+    FMA; ``-v2``), else the machine name. Floating-point results in the last bits depend on it:
+    OpenBLAS, NumPy and HPIPM's BLASFEO pick their kernels at run time, and -march=native compiles
+    for it; records of exact numbers (``tests/data/setpoint_golden-<class>.npz``) are per class."""
+    flags: set[str] = set()
+    for line in cpu_fingerprint().splitlines():
+        if line.startswith("flags"):
+            flags = set(line.split(":", 1)[1].split())
+    if platform.machine() != "x86_64" or not flags:
+        return platform.machine()
+    if {"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"} <= flags:
+        return "x86_64-v4"
+    if {"avx2", "fma", "bmi2", "movbe"} <= flags:
+        return "x86_64-v3"
+    return "x86_64-v2"
 
 
 @lru_cache(maxsize=1)

@@ -38,10 +38,9 @@ import casadi as ca
 import numpy as np
 
 from toolkit.codegen import compile_functions, symbol_name
-from toolkit.errors import warn_once
 from toolkit.compiled.native import _BufferCaller, _NativeCaller, _NativeLibrary
 from toolkit.compiled.ode import BAD_START, FINISHED, LEFT_DOMAIN, Dop853
-from toolkit.errors import QuadloadError
+from toolkit.errors import QuadloadError, warn_once
 from toolkit.model.barrier import box_margin
 from toolkit.model.design import DesignModel
 from toolkit.model.layouts import DESIGN, DESIGN_PARAMS

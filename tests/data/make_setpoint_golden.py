@@ -1,4 +1,4 @@
-"""Write ``setpoint_golden.npz``: set-point runs recorded *before* reference tracking existed.
+"""Write ``setpoint_golden-<class>.npz``: set-point runs recorded *before* reference tracking existed.
 
 Generated on a checkout without reference tracking (commit 1aab807: main 0118f63 with the NMPC's
 reset fix, whose warm start no longer reads HPIPM slacks a previous solve left; every other entry
@@ -10,16 +10,23 @@ gives the same numbers to 1e-12. Re-running this script on a later commit overwr
 with that commit's numbers (and defeats its purpose): do it only on a checkout without the
 change under test, e.g.
 
-    git worktree add --detach /tmp/golden-main main
+    numerics=$(.venv/bin/python -c 'from toolkit.codegen import numerics_class; print(numerics_class())')
+    git worktree add --detach /tmp/golden-main 1aab807 && mkdir -p /tmp/golden-main/tests/data
     cp tests/data/make_setpoint_golden.py /tmp/golden-main/tests/data/
-    cd /tmp/golden-main && PYTHONPATH=$PWD /work/main/.venv/bin/python tests/data/make_setpoint_golden.py
+    (cd /tmp/golden-main && PYTHONPATH=$PWD $OLDPWD/.venv/bin/python tests/data/make_setpoint_golden.py $numerics)
+    cp /tmp/golden-main/tests/data/setpoint_golden-$numerics.npz tests/data/
 
-(PYTHONPATH: that checkout's toolkit, not the one the venv's editable install points at).
+(PYTHONPATH: that checkout's toolkit, not the one the venv's editable install points at). The last
+bits of these numbers depend on the CPU's micro-architecture level (``toolkit.codegen.numerics_class``:
+OpenBLAS, NumPy and BLASFEO choose kernels at run time), so there is one record per level, named
+by it; the test compares to 1e-12 against its own level's record and, on a level without one,
+to the measured spread between levels (tests/test_reference.py).
 """
 
 from __future__ import annotations
 
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +39,6 @@ CASES = ("case1", "case2")
 LAWS = ("proposed", "energy", "pid", "lqr")
 REFERENCE_ONLY = ("proposed+cbf", "nmpc")  # the reference loop alone
 EVERY = 25
-OUT = Path(__file__).with_name("setpoint_golden.npz")
 
 
 def record(traj) -> np.ndarray:
@@ -40,9 +46,11 @@ def record(traj) -> np.ndarray:
     return np.hstack([traj.obs[rows], traj.force_command[rows]])
 
 
-def main() -> None:
+def main(numerics: str) -> None:
+    """``numerics``: this machine's :func:`toolkit.codegen.numerics_class` (the old checkout has none)."""
+    OUT = Path(__file__).with_name(f"setpoint_golden-{numerics}.npz")
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent).stdout.strip()
-    out = {"commit": np.array(commit)}
+    out = {"commit": np.array(commit), "numerics": np.array(numerics)}
     for case in CASES:
         sc = load_scenario(case, ["duration_s=2"])
         for law in LAWS:
@@ -55,4 +63,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    if len(sys.argv) != 2:
+        raise SystemExit("usage: make_setpoint_golden.py NUMERICS_CLASS (see the module docstring)")
+    main(sys.argv[1])

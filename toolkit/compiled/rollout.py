@@ -10,10 +10,9 @@ from collections.abc import Mapping, Sequence
 import casadi as ca
 import numpy as np
 
-from toolkit.errors import warn_once
 from toolkit.compiled.loop import CompiledLoop, _check_monitor, get_loop, monitor_labels
 from toolkit.compiled.replay import Rollout, _meta, _record, _Sample, first_stop
-from toolkit.errors import QuadloadError
+from toolkit.errors import QuadloadError, warn_once
 from toolkit.laws import make_controller
 from toolkit.laws.base import CasadiLawController
 from toolkit.model.params import PlantParams
