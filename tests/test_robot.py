@@ -105,3 +105,21 @@ def test_a_urdf_that_disagrees_with_its_params_is_one_line(tmp_path, capsys):
     assert main(["simulate", "--case", "case1", "--controller", "lqr", "--robot", str(d), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "quad.mass = 1.5 but params.toml says 1.6" in err[0], err
+
+
+def test_the_shipped_iris_gains_are_iris_s_and_settle_case_1(tmp_path):
+    """examples/robots/iris/gains/proposed.toml: made by `quadload design --robot examples/robots/iris`
+    (its recorded command); on iris Case 1 with it settles inside every limit (docs/findings-mission.md:
+    14.04 s), which the bundled vehicle's gains never do in 30 s."""
+    import tomllib
+
+    gains = IRIS / "gains" / "proposed.toml"
+    meta = tomllib.loads(gains.read_text())["meta"]
+    assert meta["controller"] == "proposed" and "--robot examples/robots/iris" in meta["command"]
+    assert meta["objective_tuned"] < meta["objective_start"]
+    out = tmp_path / "out"
+    code = main(["simulate", "--robot", str(IRIS), "--case", "case1", "--controller", "proposed", "--gains", str(gains),
+                 "--out", str(out)])
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert code == 0 and metrics["status"] == "finished" and metrics["settled"]
+    assert abs(metrics["settling_time_s"]["all"] - 14.04) < 0.01
