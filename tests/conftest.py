@@ -1,3 +1,4 @@
+import os
 from pathlib import Path
 
 import numpy as np
@@ -5,6 +6,10 @@ import pytest
 
 from toolkit.model.params import load_plant_params
 from toolkit.plant.system import build_system
+
+# no progress lines in the tests' captured stderr (tests that check progress set it themselves); the
+# CLI subprocesses the tests start inherit it
+os.environ.setdefault("QUADLOAD_PROGRESS", "0")
 
 
 @pytest.fixture(scope="session")

@@ -44,6 +44,7 @@ import casadi as ca
 
 from toolkit.errors import warn_once
 from toolkit.progress import bar as progress_bar
+from toolkit.progress import mode as progress_mode
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CACHE_ENV, COMPILER_ENV, PROGRESS_ENV = "QUADLOAD_CACHE", "QUADLOAD_CC", "QUADLOAD_PROGRESS"
@@ -209,8 +210,9 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
 
 def _run_with_progress(argv: list[str], label: str, timeout: float) -> subprocess.CompletedProcess:
     """``subprocess.run(argv)`` (output captured) with a progress bar of the elapsed time: a
-    compile can take a minute and must not look like a hang."""
-    with progress_bar(label, None, unit="s", leave=False) as bar, \
+    compile can take a minute and must not look like a hang. A bar on a terminal only: in a log
+    the compile's own line (:func:`show_progress`) says it, with its time."""
+    with progress_bar(label, None, unit="s", leave=False, enabled=progress_mode() == "bar") as bar, \
             subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:
         t0 = time.perf_counter()
         while True:

@@ -14,14 +14,12 @@ import logging
 import math
 import os
 import re
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from tqdm import tqdm
 
 from toolkit import interrupt
 from toolkit.compiled import get_loop, run_sample
@@ -32,6 +30,7 @@ from toolkit.model.design import DesignModel
 from toolkit.model.kinematics import design_from_obs
 from toolkit.model.layouts import DESIGN
 from toolkit.plant.system import build_system
+from toolkit.progress import new_bar
 from toolkit.simulation.disturbances import pushed
 from toolkit.simulation.loop import RunTimeout
 from toolkit.simulation.mission import mission_metrics
@@ -392,9 +391,9 @@ def run_dask(spec: CampaignSpec, client, indices: Sequence[int] | None = None, r
 
 
 def progress_bar(label: str, total: int):
-    """A tqdm bar on stderr (rate in rollouts per minute); ``update(done, total)`` style."""
-    bar = tqdm(total=total, desc=label, unit="rollout", file=sys.stderr, dynamic_ncols=True, mininterval=0.5,
-               disable=None, leave=True)
+    """Progress in rollouts on stderr (:func:`toolkit.progress.new_bar`: a bar on a terminal,
+    lines in a log); ``update(done, total)`` style."""
+    bar = new_bar(label, total, unit="rollout", leave=True)
 
     def show(done: int, total: int) -> None:
         bar.update(done - bar.n)
