@@ -104,6 +104,19 @@ def euler_rates_from_body_rates(phi, theta, omega):
     )
 
 
+def _design_from_obs_index() -> np.ndarray:
+    """Per DESIGN entry, the observation entry :func:`design_from_obs` copies into it."""
+    idx = np.full(DESIGN.size, -1, dtype=np.intp)
+    for name in SHARED_FIELDS:
+        idx[DESIGN[name]] = np.arange(OBS.size)[OBS[name]]
+    assert (idx >= 0).all()  # every design field is an observation field
+    return idx
+
+
+# design_from_obs(obs) == obs[DESIGN_FROM_OBS] for one observation vector (a controller's per-step copy)
+DESIGN_FROM_OBS = _design_from_obs_index()
+
+
 def design_from_obs(obs):
     """The design-model state seen through the observation map.
 

@@ -17,7 +17,7 @@ from toolkit.laws.nmpc.problem import BOXED, NmpcProblem
 from toolkit.laws.nmpc.settings import PATHS, SIGNALS, VIOLATION_TOL, NmpcSettings, nmpc_settings
 from toolkit.laws.nmpc.solvers import Fallback, NmpcStatus, make_solver
 from toolkit.model.design import design_model
-from toolkit.model.kinematics import design_from_obs
+from toolkit.model.kinematics import DESIGN_FROM_OBS
 
 
 class NmpcController:
@@ -48,6 +48,7 @@ class NmpcController:
         self.counts = {s.name: 0 for s in NmpcStatus}
         self.fallbacks = {f.name: 0 for f in Fallback}
         self._last_warm = np.zeros(self.problem.nw)
+        self._shifted = np.zeros(self.problem.nw)
 
     def track(self, t: float, r: np.ndarray) -> None:
         """The reference over the horizon, t + tau_k, from the scenario's reference (``r``, the
@@ -67,7 +68,7 @@ class NmpcController:
         pb, s, solver = self.problem, self.problem.settings, self.solver
         t0 = time.perf_counter()
         if self._have_plan:
-            solver.w[:] = pb.shift @ solver.w
+            solver.w[:] = pb.shift_plan(solver.w, self._shifted)
         else:  # the first step, or after the LQR took over: restart from an LQR rollout
             solver.w[:] = pb.rollout(x)
             solver.restart()
@@ -84,7 +85,7 @@ class NmpcController:
 
     def __call__(self, t: float, obs: np.ndarray) -> np.ndarray:
         pb = self.problem
-        x = design_from_obs(obs)
+        x = np.take(obs, DESIGN_FROM_OBS)  # design_from_obs(obs), without its per-field loop
         t0 = time.perf_counter()
         status, F = self.solve(x)
         solve_time = time.perf_counter() - t0
