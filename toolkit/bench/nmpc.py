@@ -85,6 +85,9 @@ def _stats(traj, every: int, rec: _PhaseRecorder) -> dict[str, object]:
     if names:
         n = min(rest.size, ph.shape[0])
         breakdown["other"] = float(np.median(rest[:n] - ph[:n].sum(axis=1)) * 1e6)
+    call = traj.signals["controller_time_s"][steps][1:]
+    per_qp_iteration = _per_qp_iteration_us(ph[:, names.index("qp_solve")] if "qp_solve" in names else np.zeros(0),
+                                            np.asarray(qp_iterations[1:], dtype=float))
     return {
         "median_ms": float(np.median(rest) * 1e3), "p95_ms": float(np.percentile(rest, 95) * 1e3),
         "max_ms": float(rest.max() * 1e3), "first_step_ms": float(t[0] * 1e3), "steps": int(steps.size),
@@ -92,6 +95,10 @@ def _stats(traj, every: int, rec: _PhaseRecorder) -> dict[str, object]:
         "failed_steps": int(np.count_nonzero(traj.signals["nmpc_status"][steps])),
         "controller_call_median_ms": float(np.median(traj.signals["controller_time_s"][steps][1:]) * 1e3),
         "breakdown_us": breakdown,
+        # the QP solve's time per HPIPM interior-point iteration (median over steps that iterated), and
+        # the controller call's time outside the solve (observation copy, violation signals) [us]
+        "qp_solve_per_qp_iteration_us": per_qp_iteration,
+        "outside_solve_median_us": float(np.median(call - rest) * 1e6) if rest.size else 0.0,
         # the QP solver's own iterations a step (HPIPM's interior point; 0 where not reported)
         "qp_iterations_median": float(np.median(qp_iterations[1:])) if len(qp_iterations) > 1 else 0.0,
         "qp_iterations_p95": float(np.percentile(qp_iterations[1:], 95)) if len(qp_iterations) > 1 else 0.0,
@@ -99,6 +106,14 @@ def _stats(traj, every: int, rec: _PhaseRecorder) -> dict[str, object]:
         "cpu_median_ms": float(np.median(cpu) * 1e3) if cpu.size else 0.0,
         "cpu_p95_ms": float(np.percentile(cpu, 95) * 1e3) if cpu.size else 0.0,
     }
+
+
+def _per_qp_iteration_us(qp_solve_s: np.ndarray, iterations: np.ndarray) -> float:
+    """Median over steps of the QP solve's wall time [s] divided by its HPIPM iterations, in us
+    (0 when no step reports iterations: CasADi's conic paths)."""
+    n = min(qp_solve_s.size, iterations.size)
+    it = iterations[:n] > 0
+    return float(np.median(qp_solve_s[:n][it] / iterations[:n][it]) * 1e6) if it.any() else 0.0
 
 
 def bench_nmpc(seconds: float = 30.0, case: str = "case1") -> dict[str, object]:
