@@ -40,10 +40,9 @@ def profile(calls: int) -> dict[str, float]:
     run_scenario(sc, ctl, system_for(sc))
     pb, s = ctl.problem, ctl.solver
     qp, lib = s.fast, s.fast.lib
-    out = np.zeros(pb.nw)
     status = ctypes.c_int()
     res = {
-        "shift (NumPy)": median_us(lambda: pb.shift_plan(s.w, out), calls),
+        "shift (SciPy CSR product)": median_us(lambda: pb.shift @ s.w, calls),
         "QP data (compiled CasADi: RK4 + Jacobian, 40 intervals)": median_us(s._lin, calls),
         "gradient (NumPy)": median_us(lambda: pb.gradient(s.w, s.grad), calls),
         "linearise (QP data + gradient + bounds)": median_us(s.linearise, calls),

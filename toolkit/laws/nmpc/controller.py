@@ -48,7 +48,6 @@ class NmpcController:
         self.counts = {s.name: 0 for s in NmpcStatus}
         self.fallbacks = {f.name: 0 for f in Fallback}
         self._last_warm = np.zeros(self.problem.nw)
-        self._shifted = np.zeros(self.problem.nw)
 
     def track(self, t: float, r: np.ndarray) -> None:
         """The reference over the horizon, t + tau_k, from the scenario's reference (``r``, the
@@ -68,7 +67,7 @@ class NmpcController:
         pb, s, solver = self.problem, self.problem.settings, self.solver
         t0 = time.perf_counter()
         if self._have_plan:
-            solver.w[:] = pb.shift_plan(solver.w, self._shifted)
+            solver.w[:] = pb.shift @ solver.w
         else:  # the first step, or after the LQR took over: restart from an LQR rollout
             solver.w[:] = pb.rollout(x)
             solver.restart()

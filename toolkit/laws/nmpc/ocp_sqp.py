@@ -79,7 +79,6 @@ class OcpSqp(SqpSolver):
         self.lbx, self.ubx = np.zeros(nb * N), np.zeros(nb * N)
         self.lbxv, self.ubxv = self.lbx.reshape(N, nb), self.ubx.reshape(N, nb)
         self.lbu, self.ubu = np.zeros(N), np.zeros(N)
-        self._Y, self._Fz = np.zeros((N, nb)), np.zeros(N)  # the plan's boxed states [m, rad] and F_z [N]
         self.idxbx = np.tile(np.arange(nb, dtype=np.int32), N)
         self.idxbu = np.full(N, F_Z, dtype=np.int32)
         # soft constraints: every boxed state of stages 1..N; in [bu; bx; g] order they sit after
@@ -162,12 +161,10 @@ class OcpSqp(SqpSolver):
         t0 = time.perf_counter()
         self._lin()
         pb.gradient(self.w, self.grad)
-        Y, Fz = self._Y, self._Fz
-        np.take(self.w, pb.i_boxed, out=Y)
+        Y = self.w[pb.ix[1:, :BOXED.size]]
         np.subtract(pb.node_lo, Y, out=self.lbxv)
         np.subtract(pb.node_hi, Y, out=self.ubxv)
-        np.take(self.w, pb.i_Fz, out=Fz)
-        np.subtract(pb.F_z_min, Fz, out=self.lbu)
+        np.subtract(pb.F_z_min, self.w[pb.iu[:, F_Z]], out=self.lbu)
         self._tick("linearise", t0)
 
     def step(self, tight: bool) -> bool:

@@ -301,11 +301,7 @@ class NmpcProblem:
             lbg[o + ROWS.tilt.start:o + ROWS.tilt.stop] = -np.inf
         self.lbg, self.ubg = lbg, ubg
         self.shift = self._shift_matrix()
-        self._shift_terms = self._shift_terms_of(self.shift)
-        self._shift_tmp = [np.zeros(rows.size) for rows, _, _ in self._shift_terms]
-        # flat indices into w: the boxed states of nodes 1..N (N x 5, node-major) and F_z of stages 0..N-1
-        self.i_boxed = np.ascontiguousarray(self.ix[1:, :BOXED.size])
-        self.i_Fz = np.ascontiguousarray(self.iu[:, F_Z])
+        # the last node's slice of w (the gradient's terminal block)
         self._xN = slice(int(self.ix[N][0]), int(self.ix[N][-1]) + 1)
         assert np.array_equal(self.ix[N], np.arange(self.nw)[self._xN])  # the last node is w's tail
         self._dN = np.zeros(nx)
@@ -336,32 +332,6 @@ class NmpcProblem:
             for i in range(3):
                 rows.append(self.iu[k][i]); cols.append(self.iu[j][i]); vals.append(1.0)
         return sp.csr_matrix((vals, (rows, cols)), shape=(self.nw, self.nw))
-
-    @staticmethod
-    def _shift_terms_of(shift: sp.csr_matrix) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """The shift's entries as (rows, columns, weights), the j-th term holding every row's j-th
-        stored entry (rows with more than j entries): :meth:`shift_plan` sums them in this order."""
-        counts = np.diff(shift.indptr)
-        terms = []
-        for j in range(int(counts.max(initial=0))):
-            rows = np.flatnonzero(counts > j)
-            at = shift.indptr[rows] + j
-            terms.append((rows, shift.indices[at].astype(np.intp), shift.data[at].copy()))
-        return terms
-
-    def shift_plan(self, w: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """``out`` = shift @ ``w`` (``out`` must not be ``w``) with no allocation beyond small index
-        temporaries: per row 0 + a_0 w_{c_0} + a_1 w_{c_1}, the sum in the order SciPy's CSR
-        product takes (the same result, to the bit)."""
-        out.fill(0.0)
-        for (rows, cols, vals), tmp in zip(self._shift_terms, self._shift_tmp):
-            np.take(w, cols, out=tmp)
-            np.multiply(tmp, vals, out=tmp)
-            if rows.size == out.size:
-                np.add(out, tmp, out=out)
-            else:
-                out[rows] += tmp
-        return out
 
     def set_reference(self, rows: np.ndarray) -> None:
         """Follow a moving reference over the horizon: ``rows`` (N + 1, :data:`REFERENCE`) the
