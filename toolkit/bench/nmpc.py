@@ -13,7 +13,10 @@ same problem for every path: 40 intervals over 2 s, the scenario's [nmpc] table)
 * the controller call's CPU time (``time.thread_time``: on a shared machine the wall clock also
   counts the time the process waits for a core);
 * where a step's time goes (``nmpc_<path>_breakdown_us``: the median over steps of each phase of
-  :data:`toolkit.laws.nmpc.solvers.PHASES`, and ``other``: the rest of the solve);
+  :data:`toolkit.laws.nmpc.solvers.PHASES`, and ``other``: the rest of the solve), the QP solve's
+  time per HPIPM interior-point iteration (``nmpc_<path>_qp_solve_per_qp_iteration_us``) and the
+  controller call's time outside the solve (``nmpc_<path>_outside_solve_median_us``), in us
+  (docs/nmpc-speed.md; ``examples/profile_nmpc_step.py`` times each piece on its own);
 * ``nmpc_compile_s``: the one-off build with an empty cache: the problem's Functions, C code
   generation, gcc, loading (``build_problem`` in a fresh temporary cache directory);
 * ``nmpc_cached_start_s``: what a second run pays before its first step: the same build with the
