@@ -14,9 +14,8 @@ same problem for every path: 40 intervals over 2 s, the scenario's [nmpc] table)
   counts the time the process waits for a core);
 * where a step's time goes (``nmpc_<path>_breakdown_us``: the median over steps of each phase of
   :data:`toolkit.laws.nmpc.solvers.PHASES`, and ``other``: the rest of the solve), the QP solve's
-  time per HPIPM interior-point iteration (``nmpc_<path>_qp_solve_per_qp_iteration_us``) and the
-  controller call's time outside the solve (``nmpc_<path>_outside_solve_median_us``), in us
-  (docs/nmpc-speed.md; ``examples/profile_nmpc_step.py`` times each piece on its own);
+  time per HPIPM interior-point iteration (``nmpc_<path>_qp_solve_per_qp_iteration_us``, us;
+  docs/nmpc-speed.md; ``examples/profile_nmpc_step.py`` times each piece on its own);
 * ``nmpc_compile_s``: the one-off build with an empty cache: the problem's Functions, C code
   generation, gcc, loading (``build_problem`` in a fresh temporary cache directory);
 * ``nmpc_cached_start_s``: what a second run pays before its first step: the same build with the
@@ -88,7 +87,6 @@ def _stats(traj, every: int, rec: _PhaseRecorder) -> dict[str, object]:
     if names:
         n = min(rest.size, ph.shape[0])
         breakdown["other"] = float(np.median(rest[:n] - ph[:n].sum(axis=1)) * 1e6)
-    call = traj.signals["controller_time_s"][steps][1:]
     per_qp_iteration = _per_qp_iteration_us(ph[:, names.index("qp_solve")] if "qp_solve" in names else np.zeros(0),
                                             np.asarray(qp_iterations[1:], dtype=float))
     return {
@@ -98,10 +96,8 @@ def _stats(traj, every: int, rec: _PhaseRecorder) -> dict[str, object]:
         "failed_steps": int(np.count_nonzero(traj.signals["nmpc_status"][steps])),
         "controller_call_median_ms": float(np.median(traj.signals["controller_time_s"][steps][1:]) * 1e3),
         "breakdown_us": breakdown,
-        # the QP solve's time per HPIPM interior-point iteration (median over steps that iterated), and
-        # the controller call's time outside the solve (observation copy, violation signals) [us]
+        # the QP solve's time per HPIPM interior-point iteration [us] (median over steps that iterated)
         "qp_solve_per_qp_iteration_us": per_qp_iteration,
-        "outside_solve_median_us": float(np.median(call - rest) * 1e6) if rest.size else 0.0,
         # the QP solver's own iterations a step (HPIPM's interior point; 0 where not reported)
         "qp_iterations_median": float(np.median(qp_iterations[1:])) if len(qp_iterations) > 1 else 0.0,
         "qp_iterations_p95": float(np.percentile(qp_iterations[1:], 95)) if len(qp_iterations) > 1 else 0.0,
