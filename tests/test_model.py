@@ -7,6 +7,7 @@ import pytest
 from robot import URDF_PATH
 from toolkit.errors import QuadloadError
 from toolkit.model.aba import build_twin
+from toolkit.model.kinematics import DESIGN_FROM_OBS, design_from_obs
 from toolkit.model.layouts import OBS
 from toolkit.model.robot import load_model
 from toolkit.plant.multibody import MultibodyPlant
@@ -176,3 +177,11 @@ def test_twin_with_inertia_inputs_matches_pinocchio(system, rng):
     assert worst <= 1e-9
     with pytest.raises(QuadloadError, match="inertia_inputs"):
         build_twin(pm0, inertia_inputs=(0,))
+
+
+def test_design_from_obs_index_is_design_from_obs(rng):
+    """The NMPC's per-step copy (one index array) gives what design_from_obs gives, for one
+    observation vector."""
+    for _ in range(5):
+        obs = rng.normal(size=OBS.size)
+        assert np.array_equal(np.take(obs, DESIGN_FROM_OBS), design_from_obs(obs))

@@ -57,7 +57,8 @@ def stage_function(design: DesignModel, rk4_steps: int) -> ca.Function:
     jac = ca.jacobian(rows, ca.vertcat(x, F))
     # cse: the rows and the Jacobian share subexpressions the graph holds twice; merging them
     # leaves every remaining operation as it was (same results, to the bit) and removes 12 % of
-    # the stage's instructions (10,087 -> 8,871 at rk4_steps = 3): the real-time step's QP data
+    # the stage's instructions (10,087 -> 8,871 at rk4_steps = 3): 12 % less work on CasADi's
+    # virtual machine (nmpc.compile = false); compiled, gcc had merged most of them (1 % faster)
     return ca.Function("nmpc_stage", [x, F, h, p, F_max, slope], [rows, jac],
                        ["x", "F", "h", "p", "F_max", "tilt_slope"], ["rows", "jac"], {"cse": True})
 
