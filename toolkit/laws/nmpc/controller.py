@@ -17,7 +17,7 @@ from toolkit.laws.nmpc.problem import BOXED, NmpcProblem
 from toolkit.laws.nmpc.settings import PATHS, SIGNALS, VIOLATION_TOL, NmpcSettings, nmpc_settings
 from toolkit.laws.nmpc.solvers import Fallback, NmpcStatus, make_solver
 from toolkit.model.design import design_model
-from toolkit.model.kinematics import design_from_obs
+from toolkit.model.kinematics import DESIGN_FROM_OBS
 
 
 class NmpcController:
@@ -84,7 +84,7 @@ class NmpcController:
 
     def __call__(self, t: float, obs: np.ndarray) -> np.ndarray:
         pb = self.problem
-        x = design_from_obs(obs)
+        x = np.take(obs, DESIGN_FROM_OBS)  # design_from_obs(obs), without its per-field loop
         t0 = time.perf_counter()
         status, F = self.solve(x)
         solve_time = time.perf_counter() - t0

@@ -55,8 +55,12 @@ def stage_function(design: DesignModel, rk4_steps: int) -> ca.Function:
             for j in range(N_TILT)]
     rows = ca.vertcat(xk, thrust, *tilt)
     jac = ca.jacobian(rows, ca.vertcat(x, F))
+    # cse: the rows and the Jacobian share subexpressions the graph holds twice; merging them
+    # leaves every remaining operation as it was (same results, to the bit) and removes 12 % of
+    # the stage's instructions (10,087 -> 8,871 at rk4_steps = 3): 12 % less work on CasADi's
+    # virtual machine (nmpc.compile = false); compiled, gcc had merged most of them (1 % faster)
     return ca.Function("nmpc_stage", [x, F, h, p, F_max, slope], [rows, jac],
-                       ["x", "F", "h", "p", "F_max", "tilt_slope"], ["rows", "jac"])
+                       ["x", "F", "h", "p", "F_max", "tilt_slope"], ["rows", "jac"], {"cse": True})
 
 
 def qp_data_function(stage: ca.Function, N: int, name: str) -> ca.Function:
@@ -298,6 +302,10 @@ class NmpcProblem:
             lbg[o + ROWS.tilt.start:o + ROWS.tilt.stop] = -np.inf
         self.lbg, self.ubg = lbg, ubg
         self.shift = self._shift_matrix()
+        # the last node's slice of w (the gradient's terminal block)
+        self._xN = slice(int(self.ix[N][0]), int(self.ix[N][-1]) + 1)
+        assert np.array_equal(self.ix[N], np.arange(self.nw)[self._xN])  # the last node is w's tail
+        self._dN = np.zeros(nx)
 
         # J as scipy CSC (for J^T lambda): same pattern as the compiled output
         self._J_colptr = np.array(self.J_sparsity.colind())
@@ -372,10 +380,10 @@ class NmpcProblem:
         """H (w - w_ref) into ``out`` without a sparse product: H is diagonal but for the terminal
         node's block (2 (P + c_N Q))."""
         np.subtract(w, self.w_ref, out=out)
-        xN = self.ix[self.N]
-        dN = out[xN].copy()
+        dN = self._dN
+        dN[:] = out[self._xN]
         np.multiply(out, self._H_diag, out=out)
-        out[xN] = self._H_terminal @ dN
+        np.matmul(self._H_terminal, dN, out=out[self._xN])
         return out
 
     def cost(self, w: np.ndarray) -> float:
