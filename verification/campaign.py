@@ -24,13 +24,15 @@ import numpy as np
 from tqdm import tqdm
 
 from toolkit import interrupt
-from toolkit.compiled import get_loop, run_sample
+from toolkit.compiled import get_loop, horizon_of, record_rows, reference_table, run_sample, run_sample_rows, valid_periods
+from toolkit.compiled.replay import _record, _Sample
 from toolkit.errors import QuadloadError
 from toolkit.laws import make_controller, spec_of
 from toolkit.laws.base import CasadiLawController
 from toolkit.model.design import DesignModel
 from toolkit.model.kinematics import design_from_obs
-from toolkit.model.layouts import DESIGN
+from toolkit.model.layouts import DESIGN, OBS
+from toolkit.plant.inner_loop import INNER_OUT
 from toolkit.plant.system import build_system
 from toolkit.simulation.disturbances import pushed
 from toolkit.simulation.loop import RunTimeout
@@ -74,6 +76,11 @@ class CampaignSpec:
     # compiled engine: stop computing a run at the chunk where it stopped (same record); False
     # computes every run's whole horizon, the path before this existed (the benchmark's baseline)
     early_stop: bool = True
+    # compiled engine, early stop on: "summary" reads each sample's summary from the loop's
+    # arrays (each row scanned once for the stop, no Trajectory built: _compiled_summary);
+    # "record" records the sample's Trajectory and post-processes it, the path before the summary
+    # path (the benchmark's baseline; the same summary to 1e-9). Replays record either way.
+    path: str = "summary"
 
     def validate(self) -> None:
         """One line naming the field and its range, before anything runs."""
@@ -81,6 +88,8 @@ class CampaignSpec:
             raise QuadloadError(f"plant '{self.plant}' is unknown; valid: {', '.join(sampling.PLANTS)}")
         if self.engine not in ENGINES:
             raise QuadloadError(f"engine '{self.engine}' is unknown; valid: {', '.join(ENGINES)}")
+        if self.path not in PATHS:
+            raise QuadloadError(f"path '{self.path}' is unknown; valid: {', '.join(PATHS)}")
         spec_of(self.controller)  # an unknown law (or wrapper): one line listing the valid ones
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise QuadloadError(f"seed = {self.seed!r} must be an integer")
@@ -93,6 +102,7 @@ class CampaignSpec:
 
 
 ENGINES = ("compiled", "reference")
+PATHS = ("summary", "record")
 SEED = Number(0, 2**63 - 1, integer=True)
 # a campaign's samples are Sobol points: scipy's generator stops at 2^30, and 10^7 rollouts is
 # already days on one machine
@@ -110,6 +120,7 @@ class _Context:
     vdot_cache: dict = field(default_factory=dict)
     loop: object = None  # the compiled multibody loop (built at the first multibody sample)
     callers: object = None  # its callers (one thread per process evaluates samples)
+    reference_rows: np.ndarray | None = None  # the run's reference at each control period (read-only; the loop's horizon)
 
 
 @lru_cache(maxsize=8)
@@ -149,8 +160,11 @@ def evaluate_sample(spec: CampaignSpec, ctx: _Context, sample: sampling.Sample) 
     if spec.plant == "multibody" and spec.engine == "compiled" and isinstance(ctx.controller, CasadiLawController):
         _ensure_loop(ctx)
     t0 = time.perf_counter()
+    summary_path = (spec.plant == "multibody" and spec.engine == "compiled" and spec.early_stop and spec.path == "summary"
+                    and isinstance(ctx.controller, CasadiLawController))
     try:
-        data = rollout_sample(spec, ctx, sample, deadline=t0 + spec.timeout_s)
+        data = (_compiled_summary(ctx, sample, t0 + spec.timeout_s) if summary_path
+                else rollout_sample(spec, ctx, sample, deadline=t0 + spec.timeout_s))
     except RunTimeout as exc:
         return {"index": sample.index, "seed": spec.seed, "status": "timeout", "reason": f"timed out after {spec.timeout_s:g} s ({exc})",
                 "wall_s": time.perf_counter() - t0, "sample": sample.as_dict()}
@@ -266,6 +280,64 @@ def _compiled_multibody(ctx: _Context, sample: sampling.Sample, deadline: float 
                        margins=margins, margin_names=names,
                        states=states[at_ctl], z=_logged_z(traj, ctl)[at_ctl], status=traj.status.value, reason=traj.reason,
                        trajectory=traj, margin_t=traj.t, margin_states=states, performance=perf)
+
+
+def _compiled_summary(ctx: _Context, sample: sampling.Sample, deadline: float | None) -> RolloutData:
+    """What :func:`_compiled_multibody` gives :func:`verification.summary.summarise`, read from
+    the compiled loop's arrays (:func:`toolkit.compiled.run_sample_rows`: the run stopped at the
+    chunk where it stopped, each row scanned about once for the stop) instead of a recorded
+    Trajectory: the same rows (:func:`toolkit.compiled.record_rows`), margins, states, V, V_dot
+    and performance, so the same summary. A moving reference records the Trajectory (the
+    mission metrics read it)."""
+    ctl = ctx.controller
+    truth = ctx.scenario.plant.with_overrides(sample.plant) if sample.plant else ctx.scenario.plant
+    _ensure_loop(ctx)
+    loop = ctx.loop
+    lay = loop.layout
+    run = dataclasses.replace(ctx.run, disturbances=sampling.sample_disturbances(sample), wind=sampling.sample_wind(ctx.run.wind, sample))
+    if ctx.reference_rows is None:
+        _, N = horizon_of(run, loop.P, loop.dt)
+        ctx.reference_rows = reference_table(run, N, loop.P, loop.dt)
+        ctx.reference_rows.setflags(write=False)
+    y0 = initial_state(sampling.sample_initial(ctx.scenario.initial, sample), truth, lay)
+    out, stop = run_sample_rows(loop, run, ctl, truth, y0, ctx.callers, deadline, ctx.reference_rows)
+    rows = record_rows(out, stop, loop.P, ctl)
+    O, S = rows["O"], rows["S"]
+    dt = loop.dt
+    t_rows = np.arange(O.shape[0]) * dt
+    signals = dict(zip(ctl.signal_names, rows["Z"].T))
+    corridor = run.reference.corridor.bounds(t_rows) if run.reference.moving else None
+    margins = constraints.multibody_row_margins(O[:, OBS.R_b], O[:, OBS.alpha], O[:, OBS.beta], signals, rows["K"][:, 0],
+                                                S[:, INNER_OUT.rotor_demand], run.task.k_c, truth.thrust_max,
+                                                constraints.z_bounds(ctl), corridor)
+    states = design_from_obs(O)
+    R_b = O[:, OBS.R_b]
+    perf = sample_performance(t_rows, R_b, O[:, OBS.alpha], O[:, OBS.beta], rows["F"], np.asarray(run.task.set_point, dtype=float),
+                              R_b[0], truth.total_mass * truth.gravity, S[:, INNER_OUT.saturated_rotors])
+    if run.reference.moving:
+        perf |= mission_performance(_record(loop, out, _Sample(y0=y0, params=truth, controller=ctl, c=None), run, stop,
+                                            loop.engine, 0.0).trajectory, run)
+    names = constraints.multibody_names(constraints.z_bounds(ctl))
+    z_logged = np.column_stack([signals[n] for n in ctl.signal_names if n in ctl.z_names]) if any(
+        n in ctl.z_names for n in ctl.signal_names) else np.zeros((O.shape[0], 0))
+    status, reason = stop.status.value, stop.reason
+    if not ctx.vdot_cache["monitors"]:
+        return RolloutData(t=t_rows, V=None, vdot=None, vdot_gap=None, margins=margins, margin_names=names, states=states,
+                           z=z_logged, status=status, reason=reason, performance=perf)
+    nv = valid_periods(stop, loop.P)
+    M = out["M"][:nv]
+    col = {label: j for j, label in enumerate(loop.monitor_labels)}
+    V, vdot, vdot_plant = (M[:, col[f"lyapunov[{j}]"]] for j in range(3))
+    nz = ctl.z0.size
+    grad_z = M[:, [col[f"lyapunov[{3 + j}]"] for j in range(nz)]]
+    z = M[:, [col[f"lyapunov[{3 + nz + j}]"] for j in range(nz)]]
+    t = np.arange(nv) * loop.P * dt
+    at_ctl = np.minimum(np.arange(nv) * loop.P, O.shape[0] - 1)  # V's grid: the control steps
+    dz = np.vstack([np.diff(z, axis=0), np.zeros((1, nz))])  # the increment applied over each control period
+    gap = applied_step_gap(t, V, vdot_plant, grad_z, dz)
+    return RolloutData(t=t, V=V, vdot=vdot, vdot_gap=gap, vdot_gap_error=trapezoid_error(vdot),
+                       margins=margins, margin_names=names, states=states[at_ctl], z=z_logged[at_ctl], status=status,
+                       reason=reason, margin_t=t_rows, margin_states=states, performance=perf)
 
 
 def _disturbance_mask(t: np.ndarray, sample: sampling.Sample) -> np.ndarray:

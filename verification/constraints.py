@@ -91,6 +91,35 @@ def multibody_margins(traj, k_c, thrust_max: float, bounds=(), corridor=None) ->
         traj.cable_tension, demand.min(axis=1), thrust_max - demand.max(axis=1)])
 
 
+def multibody_row_margins(R_b: np.ndarray, alpha: np.ndarray, beta: np.ndarray, signals, tension: np.ndarray,
+                          demand: np.ndarray, k_c, thrust_max: float, bounds=(), corridor=None) -> np.ndarray:
+    """:func:`multibody_margins` from a record's rows, the same values, column by column into one
+    column-major (N, len(multibody_names(bounds))) array (each constraint's column contiguous,
+    and no reduction along the short rotor axis: the two are most of the time on 20,000 rows).
+    R_b (N, 3) quad position [m], alpha, beta (N,) swing angles [rad], ``signals`` name -> (N,)
+    the logged internal states the bounds name, tension (N,) cable tension [N], demand (N, 4)
+    the unclipped rotor demand [N]."""
+    n = R_b.shape[0]
+    names = multibody_names(bounds)
+    out = np.empty((n, len(names)), order="F")
+    out[:, :len(BOX)] = box_margins(R_b, k_c, corridor)
+    out[:, len(BOX)] = math.pi / 2 - np.abs(alpha)
+    out[:, len(BOX) + 1] = math.pi / 2 - np.abs(beta)
+    j = len(BOX) + len(SWING)
+    for b in bounds:  # a bound the law does not log: z = inf, as multibody_margins has it
+        z = signals.get(b.name, np.inf)
+        out[:, j], out[:, j + 1] = z - b.low, b.high - z
+        j += 2
+    out[:, j] = tension
+    lo, hi = demand[:, 0].copy(), demand[:, 0].copy()
+    for i in range(1, demand.shape[1]):  # np.minimum / np.maximum keep NaN, as min / max along the axis do
+        np.minimum(lo, demand[:, i], out=lo)
+        np.maximum(hi, demand[:, i], out=hi)
+    out[:, j + 1] = lo
+    out[:, j + 2] = thrust_max - hi
+    return out
+
+
 def design_margins(x: np.ndarray, z: np.ndarray, F: np.ndarray, T: np.ndarray, k_c, thrust_max: float,
                    bounds=()) -> np.ndarray:
     """(N, len(design_names(bounds))) margins along a design-model rollout (rows of x, z, F, T)."""

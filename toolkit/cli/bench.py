@@ -11,7 +11,8 @@ from toolkit.errors import QuadloadError
 from toolkit.validate import Number, argument
 
 BENCHMARKS = {"plant": "toolkit.bench", "verify": "toolkit.bench", "design": "toolkit.bench",
-              "nmpc": "toolkit.bench.nmpc", "compiled": "toolkit.bench.compiled", "campaign": "toolkit.bench.campaign"}
+              "nmpc": "toolkit.bench.nmpc", "compiled": "toolkit.bench.compiled", "campaign": "toolkit.bench.campaign",
+              "campaign-phases": "toolkit.bench.campaign_phases"}
 RANGES = {"seconds": Number(0.0, 3600.0, low_open=True), "rollout_seconds": Number(0.0, 3600.0, low_open=True),
           "repeats": Number(1, 1000, integer=True), "rollouts": Number(1, 10_000_000, integer=True),
           "workers": Number(1, 256, integer=True), "campaign": Number(0, 10_000_000, integer=True),

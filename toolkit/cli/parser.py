@@ -207,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("cases", help="list the scenarios")
     p.set_defaults(run="toolkit.cli.info:cases")
 
-    p = sub.add_parser("bench", help="benchmarks (plant, verify, nmpc, compiled)")
+    p = sub.add_parser("bench", help="benchmarks (plant, verify, nmpc, compiled, campaign, campaign-phases)")
     p.add_argument("what", nargs="?", default="plant", choices=list(BENCHMARKS))
     p.add_argument("--json", dest="json_path", default=None, help="write the figures to this JSON file (merged into it if it exists)")
     p.add_argument("--seconds", type=float, default=30.0, help="simulated time per measurement [s] (nmpc: the Case 1 run)")
@@ -222,6 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("campaign")
     g.add_argument("--samples", type=int, default=512, help="multibody samples per timed campaign (LocalCluster of 2 workers)")
     g.add_argument("--design-samples", type=int, default=128, help="design-plant samples per timed campaign")
+    g.add_argument("--controller", default="pid+cbf",
+                   help="campaign: the controller of the full-horizon rate (its samples run the whole 20 s); campaign-phases: the controller profiled")
     p.set_defaults(run="toolkit.cli.bench:run")
     return parser
 

@@ -13,8 +13,18 @@ See docs/compiled.md for the API.
 
 from toolkit.compiled.batch import BatchResult, BatchRunner, SampleSummaries, rollout_batch, worst_order
 from toolkit.compiled.loop import CHUNK_PERIODS, CompiledLoop, get_loop, monitor_labels
-from toolkit.compiled.replay import Rollout
-from toolkit.compiled.rollout import compilable, disturbance_table, law_controller, rollout, run_sample
+from toolkit.compiled.replay import Rollout, StopScan, record_rows, valid_periods
+from toolkit.compiled.rollout import (
+    compilable,
+    disturbance_table,
+    horizon_of,
+    law_controller,
+    reference_table,
+    rollout,
+    run_sample,
+    run_sample_rows,
+)
 
-__all__ = ["CHUNK_PERIODS", "BatchResult", "BatchRunner", "CompiledLoop", "Rollout", "SampleSummaries", "compilable",
-           "disturbance_table", "get_loop", "law_controller", "monitor_labels", "rollout", "rollout_batch", "run_sample", "worst_order"]
+__all__ = ["CHUNK_PERIODS", "BatchResult", "BatchRunner", "CompiledLoop", "Rollout", "SampleSummaries", "StopScan", "compilable",
+           "disturbance_table", "get_loop", "horizon_of", "law_controller", "monitor_labels", "record_rows", "reference_table",
+           "rollout", "rollout_batch", "run_sample", "run_sample_rows", "valid_periods", "worst_order"]

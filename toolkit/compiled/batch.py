@@ -19,7 +19,7 @@ from toolkit.compiled.rollout import (
     Rollout,
     _check_controller_params,
     _fixed_part,
-    _horizon_of,
+    horizon_of,
     _params_of,
     _reference_rollout,
     _run_full,
@@ -211,7 +211,7 @@ class BatchRunner:
 
     def _compiled(self, loop: CompiledLoop, probe, members, params, ys, idx, rows: _SummaryRows) -> None:
         sc = self.scenario
-        n_steps, N = _horizon_of(sc, loop.P, loop.dt)
+        n_steps, N = horizon_of(sc, loop.P, loop.dt)
         D, flags = disturbance_table(sc, N, loop.P, loop.dt)
         R = reference_table(sc, N, loop.P, loop.dt)
         sp = np.asarray(sc.task.set_point, dtype=float)

@@ -4,6 +4,7 @@ domain and a finite force, then a finite next state), and the :class:`Rollout` r
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -97,6 +98,87 @@ def first_stop(O, Y, F, dom, controller, scenario: Scenario, min_len: float, n: 
     return _Stop(first, ExitStatus.NON_FINITE, f"t = {t + dt:.3f} s: the plant state is not finite", "plant")
 
 
+class StopScan:
+    """The first stop of a run whose rows arrive chunk by chunk (the campaign's early stop): the
+    same :class:`_Stop` as :func:`first_stop` over every row, with each row tested about once.
+
+    ``clean`` (a multiple of P) is a row before which nothing stops the run. After each chunk a
+    cheap superset test runs over the rows from ``clean`` on (:meth:`StopRules.candidates`, a
+    domain margin <= 1e-12, a non-finite force command, a non-finite next state: the candidates
+    :func:`first_stop` itself starts from); without a candidate ``clean`` moves up to the chunk's
+    last rows; a candidate is settled by :func:`first_stop` from its control period on (``row0``):
+    since nothing before that row stops the run, the first stop found there is the run's.
+    :meth:`final` is :func:`first_stop` from ``clean`` to the record's end, in absolute rows."""
+
+    def __init__(self, controller, scenario: Scenario, min_len: float, P: int, dt: float):
+        self.controller, self.scenario, self.min_len, self.P, self.dt = controller, scenario, min_len, P, dt
+        self.rules = StopRules(scenario.task.set_point, scenario.limits, min_len)
+        # a set point's limits as per-column bounds (StopRules.bounds): one pass over a chunk's
+        # observations rules out every stop rule at once (a moving reference: the detailed test)
+        self.bounds = None if scenario.reference.moving else self.rules.bounds()
+        self.clean = 0
+
+    def _quiet(self, out: dict, r0: int, r1: int) -> bool:
+        """Whether no row in [r0, r1) can stop the run, in a few passes (False: look closer)."""
+        if self.bounds is None:
+            return False
+        lo, hi = self.bounds
+        O = out["O"][r0:r1]
+        if not ((O >= lo) & (O <= hi)).all():  # NaN fails both comparisons
+            return False
+        k0, k1 = r0 // self.P, -(-r1 // self.P)
+        with np.errstate(invalid="ignore", over="ignore"):
+            dom = out["dom"][k0:k1]
+            # a row sum that is not finite makes the total not finite (inf, or inf - inf = NaN)
+            return bool((dom > 1e-12).all() and np.isfinite(out["F"][k0:k1].sum()) and np.isfinite(out["Y"][r0 + 1:r1].sum()))
+
+    def _first_candidate(self, out: dict, r0: int, r1: int) -> int | None:
+        """The first row in [r0, r1) at which a stop rule may fire (None: none can)."""
+        P, rows = self.P, []
+        O = out["O"][r0:r1]
+        R_d = (self.scenario.reference.sample((r0 + np.arange(r1 - r0)) * self.dt)[:, REFERENCE.R_d]
+               if self.scenario.reference.moving else None)
+        obs = np.flatnonzero(self.rules.candidates(O, R_d))
+        if obs.size:
+            rows.append(r0 + int(obs[0]))
+        k0, k1 = r0 // P, -(-r1 // P)
+        with np.errstate(invalid="ignore", over="ignore"):
+            dom = out["dom"][k0:k1]
+            if dom.shape[1]:
+                bad = np.flatnonzero(~np.all(dom > 1e-12, axis=1))
+                if bad.size:
+                    rows.append((k0 + int(bad[0])) * P)
+            bad = np.flatnonzero(~np.isfinite(out["F"][k0:k1].sum(axis=1)))
+            if bad.size:
+                rows.append((k0 + int(bad[0])) * P)
+            bad = np.flatnonzero(~np.isfinite(out["Y"][r0 + 1:r1].sum(axis=1)))  # row r stops on a non-finite Y[r + 1]
+            if bad.size:
+                rows.append(r0 + int(bad[0]))
+        return min(rows) if rows else None
+
+    def _scan(self, out: dict, a: int, r1: int) -> _Stop:
+        P = self.P
+        return first_stop(out["O"][a:r1], out["Y"][a:r1], out["F"][a // P:], out["dom"][a // P:], self.controller,
+                          self.scenario, self.min_len, r1 - a, P, self.dt, row0=a)
+
+    def chunk(self, out: dict, r1: int) -> bool:
+        """Whether the run has stopped strictly before row ``r1 - 1`` (rows below ``r1`` computed)."""
+        c = None if self._quiet(out, self.clean, r1) else self._first_candidate(out, self.clean, r1)
+        if c is not None:
+            a = self.P * (c // self.P)
+            stop = self._scan(out, a, r1)
+            if stop.kind != "finished" and stop.last < r1 - a - 1:
+                self.clean = a
+                return True
+        self.clean = max(self.clean, self.P * ((r1 - 1) // self.P))  # nothing stops before row r1 - 1
+        return False
+
+    def final(self, out: dict, n: int) -> _Stop:
+        """The run's first stop over its ``n`` rows (:func:`first_stop` over all of them)."""
+        stop = self._scan(out, self.clean, n)
+        return dataclasses.replace(stop, last=stop.last + self.clean)
+
+
 def valid_periods(stop: _Stop, P: int) -> int:
     """Number of control periods whose step the reference loop completed (law and inner loop):
     rows k P < last, and the last row too when the stop came after it (a non-finite next state)."""
@@ -119,9 +201,13 @@ class Rollout:
     wall_s: float  # wall time of the run (Functions built; compile excluded)
 
 
-def _record(loop: CompiledLoop, out: dict, sample: _Sample, scenario: Scenario, stop: _Stop,
-            engine: str, wall_s: float) -> Rollout:
-    P, dt, ctl = loop.P, loop.dt, sample.controller
+def record_rows(out: dict, stop: _Stop, P: int, controller) -> dict[str, np.ndarray]:
+    """The rows the reference loop records up to the stop, from a compiled run's outputs: Y, O,
+    U (rotor commands), S (inner-loop signals, :data:`INNER_OUT`), K (T, r_h, v_h) per plant step
+    as computed, F (the force command in force at each row) and Z (the controller's logged
+    states, ``controller.signal_names``, after the latest update); the stopping row keeps the
+    commands in force (zero-order hold), as the reference loop does. U and S may be views of
+    ``out`` (then written in place)."""
     k = stop.last + 1
     # views of the (private) outputs when most rows are kept, copies when a short record would
     # otherwise hold the whole horizon's arrays alive
@@ -129,7 +215,7 @@ def _record(loop: CompiledLoop, out: dict, sample: _Sample, scenario: Scenario, 
     Y, O, Uc, S_in, Kin = rows(out["Y"]), rows(out["O"]), rows(out["U"]), rows(out["S"]), rows(out["K"])
     per = np.arange(k) // P
     Fc = out["F"][per]
-    log_idx = [ctl.z_names.index(s) for s in ctl.signal_names]
+    log_idx = [controller.z_names.index(s) for s in controller.signal_names]
     S_ctl = out["Z"][per][:, log_idx]
     last = stop.last
     if stop.kind != "plant":
@@ -140,6 +226,15 @@ def _record(loop: CompiledLoop, out: dict, sample: _Sample, scenario: Scenario, 
             Fc[last], Uc[last], S_in[last], S_ctl[last] = Fc[last - 1], Uc[last - 1], S_in[last - 1], S_ctl[last - 1]
         if stop.kind == "force":
             Fc[last] = out["F"][last // P]
+    return {"Y": Y, "O": O, "U": Uc, "S": S_in, "K": Kin, "F": Fc, "Z": S_ctl}
+
+
+def _record(loop: CompiledLoop, out: dict, sample: _Sample, scenario: Scenario, stop: _Stop,
+            engine: str, wall_s: float) -> Rollout:
+    P, dt, ctl = loop.P, loop.dt, sample.controller
+    k = stop.last + 1
+    r = record_rows(out, stop, P, ctl)
+    Y, O, Uc, S_in, Kin, Fc, S_ctl = (r[key] for key in ("Y", "O", "U", "S", "K", "F", "Z"))
     T, ph, vh = Kin[:, 0], Kin[:, 1:4], Kin[:, 4:7]
     signals = {name: S_ctl[:, j].copy() for j, name in enumerate(ctl.signal_names)}
     for name in INNER_OUT.fields:  # the same inner-loop signals as the reference loop

@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 
 from toolkit.compiled.loop import CompiledLoop, _check_monitor, get_loop, monitor_labels
-from toolkit.compiled.replay import Rollout, _meta, _record, _Sample, first_stop
+from toolkit.compiled.replay import Rollout, StopScan, _meta, _record, _Sample, _Stop, first_stop
 from toolkit.errors import QuadloadError, warn_once
 from toolkit.laws import make_controller
 from toolkit.laws.base import CasadiLawController
@@ -44,7 +44,7 @@ def law_controller(scenario: Scenario, name: str, params: PlantParams | None = N
     return ctl
 
 
-def _horizon_of(scenario: Scenario, P: int, dt: float) -> tuple[int, int]:
+def horizon_of(scenario: Scenario, P: int, dt: float) -> tuple[int, int]:
     """(plant steps, control periods covering rows 0..steps)."""
     n_steps = int(round(scenario.duration_s / dt))
     if not (scenario.duration_s > 0 and n_steps >= 1):
@@ -148,11 +148,30 @@ def run_sample(loop: CompiledLoop, scenario: Scenario, controller: CasadiLawCont
                      callers, deadline, early_stop)
 
 
+def run_sample_rows(loop: CompiledLoop, scenario: Scenario, controller: CasadiLawController, params: PlantParams,
+                    y0: np.ndarray, callers=None, deadline: float | None = None, R: np.ndarray | None = None) -> tuple[dict, _Stop]:
+    """:func:`run_sample` without the record: the loop's output arrays (:meth:`CompiledLoop.evaluate`)
+    and the run's first stop, the run stopped at the chunk where it stopped and each row scanned
+    about once (:class:`toolkit.compiled.replay.StopScan`; the same stop as :func:`run_sample`'s).
+    ``R``: :func:`reference_table` of ``scenario`` on the loop's horizon when the caller holds it
+    (None: built here). The campaign's summary path reads its summaries from these arrays."""
+    c = loop.constants(controller.p, params, scenario.inner.vector(), scenario.task.yaw, controller.dt,
+                       controller.z_lower, controller.z_upper)
+    n_steps, N = horizon_of(scenario, loop.P, loop.dt)
+    D, flags = disturbance_table(scenario, N, loop.P, loop.dt)
+    if R is None:
+        R = reference_table(scenario, N, loop.P, loop.dt)
+    scan = StopScan(controller, scenario, params.cable_min_length, loop.P, loop.dt)
+    out = loop.evaluate(np.asarray(y0, float), controller.z0, c, D, flags, N, callers, deadline, R,
+                        lambda out, rows: scan.chunk(out, min(rows, n_steps + 1)))
+    return out, scan.final(out, min(out["rows"], n_steps + 1))
+
+
 def _run_full(loop: CompiledLoop, scenario: Scenario, sample: _Sample, callers=None, deadline: float | None = None,
               early_stop: bool = True) -> Rollout:
     """``early_stop``: stop computing at the chunk where the run stopped (the record is the same;
     False computes the whole horizon, the path before this existed, kept for the benchmark)."""
-    n_steps, N = _horizon_of(scenario, loop.P, loop.dt)
+    n_steps, N = horizon_of(scenario, loop.P, loop.dt)
     D, flags = disturbance_table(scenario, N, loop.P, loop.dt)
     R = reference_table(scenario, N, loop.P, loop.dt)
     t0 = time.perf_counter()

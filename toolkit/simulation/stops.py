@@ -72,6 +72,15 @@ class StopRules:
     def first(self, O: np.ndarray, R_d: np.ndarray | None = None) -> tuple[int, tuple[ExitStatus, str]] | None:
         """(row, (status, reason)) of the first row of ``O`` (observations, one per row) that
         stops the run, or None; ``R_d`` (rows like O): the reference positions (None: the set point)."""
+        for i in np.flatnonzero(self.candidates(O, R_d)):
+            problem = self(O[i], None if R_d is None else R_d[i])
+            if problem is not None:
+                return int(i), problem
+        return None
+
+    def candidates(self, O: np.ndarray, R_d: np.ndarray | None = None) -> np.ndarray:
+        """(rows,) bool: the rows of ``O`` that may stop the run (a superset of those ``rules``
+        stops: the limits widened by 1e-9 where rounding could differ); :meth:`first` confirms them."""
         err = O[:, OBS.R_b] - (self.set_point if R_d is None else R_d[:O.shape[0]])
         vel = O[:, OBS.R_b_dot]
         cand = ~np.isfinite(O.sum(axis=1))
@@ -81,8 +90,24 @@ class StopRules:
             cand |= (np.abs(O[:, self.i_phi]) > self.max_tilt) | (np.abs(O[:, self.i_theta]) > self.max_tilt)
             cand |= (np.abs(O[:, self.i_a]) >= self.max_swing) | (np.abs(O[:, self.i_b]) >= self.max_swing)
             cand |= O[:, self.i_L] < self.min_len
-        for i in np.flatnonzero(cand):
-            problem = self(O[i], None if R_d is None else R_d[i])
-            if problem is not None:
-                return int(i), problem
-        return None
+        return cand
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi): per observation column (:data:`OBS`) bounds such that every row :meth:`__call__`
+        stops for the set point has a value outside [lo, hi] (or NaN): a one-pass pre-test of
+        many rows before :meth:`candidates`. The distance and the speed limits hold per axis at
+        limit / sqrt(3) (a vector within that on every axis is within the limit), every bound
+        widened by 1e-9; the columns without a limit at 1e300 (no row of such values sums to a
+        non-finite number)."""
+        big = 1e300
+        lo, hi = np.full(OBS.size, -big), np.full(OBS.size, big)
+        e = math.sqrt(self.max_err2 / 3.0) * (1 - 1e-9)
+        lo[OBS.R_b], hi[OBS.R_b] = self.set_point - e, self.set_point + e
+        v = math.sqrt(self.max_v2 / 3.0) * (1 - 1e-9)
+        lo[OBS.R_b_dot], hi[OBS.R_b_dot] = -v, v
+        for i in (self.i_phi, self.i_theta):
+            lo[i], hi[i] = -self.max_tilt, self.max_tilt
+        for i in (self.i_a, self.i_b):
+            lo[i], hi[i] = -self.max_swing * (1 - 1e-9), self.max_swing * (1 - 1e-9)
+        lo[self.i_L] = self.min_len
+        return lo, hi
