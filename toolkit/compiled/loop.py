@@ -303,32 +303,36 @@ class CompiledLoop:
         if R is None:
             R = np.tile(np.asarray(self.own_reference(c), float).ravel(), (n_periods, 1))
         R = np.ascontiguousarray(R, dtype=float).reshape(n_periods, REFERENCE.size)
-        y_next, z_next = np.empty_like(y), np.empty_like(z)
         chunk, period = callers or self.callers()
         q, r = divmod(n_periods, K)
-        # chunk: (y, z, c, D, flags, R) -> (y_end, z_end, Y, O, U, S, K, F, Z, M, dom)
+        # chunk: (y, z, c, D, flags, R) -> (y_end, z_end, Y, O, U, S, K, F, Z, M, dom); the state
+        # alternates between the two rows of ys (zs): a chunk reads one and writes the other
+        ys, zs = np.empty((2, self.ny)), np.empty((2, self.nz))
+        ys[0], zs[0] = y, z
         chunk.bind_arg(2, c)
         for j in range(q):
             k0 = j * K
             if deadline is not None and time.perf_counter() > deadline:
                 raise RunTimeout(f"wall-time deadline passed at simulated t = {k0 * P * self.dt:.3f} s")
             interrupt.check()
-            rows = slice(k0 * P, (k0 + K) * P)
-            for i, a in enumerate((y, z, None, D[rows], flags[k0:k0 + K], R[k0:k0 + K])):
-                if a is not None:
-                    chunk.bind_arg(i, a)
+            cur = j % 2
+            chunk.bind_arg_rows(0, ys, cur, cur + 1)
+            chunk.bind_arg_rows(1, zs, cur, cur + 1)
+            chunk.bind_arg_rows(3, D, k0 * P, (k0 + K) * P)
+            chunk.bind_arg_rows(4, flags, k0, k0 + K)
+            chunk.bind_arg_rows(5, R, k0, k0 + K)
             for i, k in enumerate(("Y", "O", "U", "S", "K"), start=2):
-                chunk.bind_res(i, out[k][rows])
+                chunk.bind_res_rows(i, out[k], k0 * P, (k0 + K) * P)
             for i, k in enumerate(("F", "Z", "M", "dom"), start=7):
-                chunk.bind_res(i, out[k][k0:k0 + K])
-            chunk.bind_res(0, y_next)
-            chunk.bind_res(1, z_next)
+                chunk.bind_res_rows(i, out[k], k0, k0 + K)
+            chunk.bind_res_rows(0, ys, 1 - cur, 2 - cur)
+            chunk.bind_res_rows(1, zs, 1 - cur, 2 - cur)
             chunk()
-            y, y_next = y_next, y
-            z, z_next = z_next, z
             if stopped is not None and stopped(out, (k0 + K) * P):
                 out["rows"] = (k0 + K) * P
                 return out
+        y, z = ys[q % 2].copy(), zs[q % 2].copy()
+        y_next = np.empty_like(y)
         # period: (flag, y, z, c, d, r) -> (y_end, z_end, Y, O, U, S, K, F, M, dom)
         period.bind_arg(3, c)
         for k0 in range(q * K, n_periods):

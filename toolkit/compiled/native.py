@@ -29,6 +29,13 @@ class _BufferCaller:
         self._keep["r", i] = a
         self._buf.set_res(i, memoryview(a))
 
+    def bind_arg_rows(self, i: int, a: np.ndarray, start: int, stop: int) -> None:
+        """Rows ``start:stop`` of the C-contiguous array ``a`` as argument ``i``."""
+        self.bind_arg(i, a[start:stop])
+
+    def bind_res_rows(self, i: int, a: np.ndarray, start: int, stop: int) -> None:
+        self.bind_res(i, a[start:stop])
+
     def __call__(self) -> None:
         self._ev()
 
@@ -63,6 +70,7 @@ class _NativeCaller:
         self._iw = np.zeros(max(n_iw, 1), dtype=native.np_int)
         self._w = np.zeros(max(n_w, 1))
         self._keep: dict[tuple[str, int], np.ndarray] = {}
+        self._base: dict[tuple[str, int], tuple[np.ndarray, int]] = {}  # slot -> (array, its address): bound rows
         checkout, release = getattr(lib, f"{name}_checkout"), getattr(lib, f"{name}_release")
         checkout.restype = ct.c_int
         release.argtypes = [ct.c_int]
@@ -76,6 +84,24 @@ class _NativeCaller:
     def bind_res(self, i: int, a: np.ndarray) -> None:
         self._keep["r", i] = a
         self._res[i] = a.ctypes.data
+
+    def _row_address(self, slot: tuple[str, int], a: np.ndarray, start: int) -> int:
+        # the array's address is read once per array bound to the slot (a.ctypes.data costs
+        # microseconds; a chunked run binds the same arrays' rows hundreds of times)
+        hit = self._base.get(slot)
+        if hit is None or hit[0] is not a:
+            if not a.flags.c_contiguous:
+                raise QuadloadError("rows can only be bound from a C-contiguous array")
+            hit = self._base[slot] = (a, a.ctypes.data)
+        return hit[1] + start * a.strides[0]
+
+    def bind_arg_rows(self, i: int, a: np.ndarray, start: int, stop: int) -> None:
+        """Rows ``start:stop`` of the C-contiguous array ``a`` as argument ``i`` (``a`` is kept alive)."""
+        self._arg[i] = self._row_address(("a", i), a, start)
+
+    def bind_res_rows(self, i: int, a: np.ndarray, start: int, stop: int) -> None:
+        """Rows ``start:stop`` of the C-contiguous array ``a`` as result ``i`` (``a`` is kept alive)."""
+        self._res[i] = self._row_address(("r", i), a, start)
 
     def __call__(self) -> None:
         if self._fn(self._arg, self._res, self._iw.ctypes.data, self._w.ctypes.data, self._mem):
