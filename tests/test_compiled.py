@@ -478,3 +478,34 @@ def test_batch_runner_on_dask_processes():
     parts = [dask.delayed(runner)(y0s[a:b], params[a:b], np.arange(a, b)) for a, b in ((0, 2), (2, 4))]
     joined = SampleSummaries.concat(dask.compute(*parts, scheduler="processes", num_workers=2))
     np.testing.assert_array_equal(joined.final_state, runner(y0s, params).final_state)
+
+
+@pytest.mark.parametrize("where", ["swing", "non-finite state", "domain candidate", "none"])
+def test_stop_scan_finds_first_stops_stop_chunk_by_chunk(where):
+    """StopScan (the campaign's summary path: each row scanned about once, chunk by chunk) gives
+    first_stop's stop over the whole record, for stops inside a chunk, on a chunk's last rows
+    and at its first, and for a candidate the law's own domain check does not confirm."""
+    from toolkit.compiled import StopScan, run_sample_rows
+
+    sc = load_scenario("case2", ["duration_s=3"])
+    ctl = make_controller("proposed", sc)
+    loop = compiled.get_loop(system_for(sc), ctl, sc.rates)
+    out0, _ = run_sample_rows(loop, sc, ctl, sc.plant, sc.initial_state(loop.layout, sc.plant))
+    P, K = loop.P, loop.chunk_periods
+    n = int(round(sc.duration_s / loop.dt)) + 1
+    for row in (7, K * P - 1, K * P, K * P + 1, 2 * K * P - P, n - 2):
+        out = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in out0.items()}
+        if where == "swing":
+            out["O"][row, OBS.alpha] = 2.0
+        elif where == "non-finite state":
+            out["Y"][row] = np.nan
+        elif where == "domain candidate":
+            out["dom"][row // P] = 0.0  # not confirmed: the observation there is inside the domain
+        ref = first_stop(out["O"], out["Y"], out["F"], out["dom"], ctl, sc, sc.plant.cable_min_length, n, P, loop.dt)
+        scan = StopScan(ctl, sc, sc.plant.cable_min_length, P, loop.dt)
+        for r1 in range(K * P, n, K * P):
+            if scan.chunk(out, min(r1, n)):
+                break
+        got = scan.final(out, n)
+        assert got == ref, (where, row)
+        assert (ref.kind == "finished") == (where in ("domain candidate", "none"))

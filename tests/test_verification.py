@@ -264,3 +264,30 @@ def test_compiled_and_reference_engines_agree_on_each_sample():
         assert a["status"] == b["status"] and a["reason"] == b["reason"]
         assert a["barrier_min_margin"] == pytest.approx(b["barrier_min_margin"], abs=1e-9)
         assert a["V0"] == pytest.approx(b["V0"], rel=1e-9)
+
+
+@pytest.mark.parametrize("controller, samples", [("proposed", 12), ("pid+cbf", 4)])
+def test_summary_path_gives_the_record_paths_report(tmp_path, controller, samples):
+    """The campaign's summary path (summaries read from the compiled loop's arrays) and the record
+    path (a Trajectory per sample, then post-processed: the path before it) give the same
+    per-sample summaries and the same report on a shared seed, to 1e-9 on every number (proposed:
+    V, V_dot, pushes, runs that leave the box; pid+cbf: no V, every run the full horizon)."""
+    import dataclasses
+
+    from toolkit.bench.campaign import max_abs_diff
+    from verification.verify import run_verification
+
+    spec = CampaignSpec(case="case2", controller=controller, plant="multibody", seed=0, samples=samples)
+    reports, per_sample = {}, {}
+    for path in ("summary", "record"):
+        s = dataclasses.replace(spec, path=path)
+        per_sample[path] = [{k: v for k, v in r.items() if k != "wall_s"} for r in run_serial(s)]
+        run_verification(s, tmp_path / path, scheduler="serial", falsify_budget=0, certificate_samples=0, log=lambda m: None,
+                         progress=False)
+        reports[path] = json.loads((tmp_path / path / "report.json").read_text())
+    for a, b in zip(per_sample["summary"], per_sample["record"]):
+        assert a["status"] == b["status"] and a["reason"] == b["reason"]
+        assert max_abs_diff(a, b)[0] <= 1e-9
+    assert max_abs_diff(reports["summary"], reports["record"])[0] <= 1e-9
+    statuses = {r["status"] for r in per_sample["summary"]}
+    assert statuses == ({"finished", "constraint violated"} if controller == "proposed" else {"finished"})

@@ -282,6 +282,20 @@ def _compiled_multibody(ctx: _Context, sample: sampling.Sample, deadline: float 
                        trajectory=traj, margin_t=traj.t, margin_states=states, performance=perf)
 
 
+class _DesignRows:
+    """The design states of a record's observation rows (:func:`design_from_obs`), computed for
+    the rows asked for (a summary reads a few dozen of 20,000): ``rows[k]``, ``rows[index_array]``, ``len``."""
+
+    def __init__(self, obs: np.ndarray):
+        self.obs = obs
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    def __getitem__(self, k):
+        return design_from_obs(self.obs[k])
+
+
 def _compiled_summary(ctx: _Context, sample: sampling.Sample, deadline: float | None) -> RolloutData:
     """What :func:`_compiled_multibody` gives :func:`verification.summary.summarise`, read from
     the compiled loop's arrays (:func:`toolkit.compiled.run_sample_rows`: the run stopped at the
@@ -310,7 +324,7 @@ def _compiled_summary(ctx: _Context, sample: sampling.Sample, deadline: float | 
     margins = constraints.multibody_row_margins(O[:, OBS.R_b], O[:, OBS.alpha], O[:, OBS.beta], signals, rows["K"][:, 0],
                                                 S[:, INNER_OUT.rotor_demand], run.task.k_c, truth.thrust_max,
                                                 constraints.z_bounds(ctl), corridor)
-    states = design_from_obs(O)
+    states = _DesignRows(O)
     R_b = O[:, OBS.R_b]
     perf = sample_performance(t_rows, R_b, O[:, OBS.alpha], O[:, OBS.beta], rows["F"], np.asarray(run.task.set_point, dtype=float),
                               R_b[0], truth.total_mass * truth.gravity, S[:, INNER_OUT.saturated_rotors])
@@ -336,7 +350,7 @@ def _compiled_summary(ctx: _Context, sample: sampling.Sample, deadline: float | 
     dz = np.vstack([np.diff(z, axis=0), np.zeros((1, nz))])  # the increment applied over each control period
     gap = applied_step_gap(t, V, vdot_plant, grad_z, dz)
     return RolloutData(t=t, V=V, vdot=vdot, vdot_gap=gap, vdot_gap_error=trapezoid_error(vdot),
-                       margins=margins, margin_names=names, states=states[at_ctl], z=z_logged[at_ctl], status=status,
+                       margins=margins, margin_names=names, states=design_from_obs(O[at_ctl]), z=z_logged[at_ctl], status=status,
                        reason=reason, margin_t=t_rows, margin_states=states, performance=perf)
 
 

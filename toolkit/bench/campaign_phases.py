@@ -142,7 +142,8 @@ def bench_phases(controller: str = "pid+cbf", samples: int = 64, seed: int = 0) 
                     rows["summary_kB"].append(len(blob) / 1e3)
                     if path == "summary":
                         statuses[r["status"]] += 1
-                        simulated.append(r["n_time"] / ctx.scenario.rates.position_hz)
+                        rates = ctx.scenario.rates  # n_time counts V's grid (control steps) for a law with V, else plant steps
+                        simulated.append(r["n_time"] / (rates.position_hz if r["has_lyapunov"] else rates.plant_hz))
         for store in stores.values():
             store.flush()
     res = {"phases_controller": controller, "phases_samples": samples, "phases_statuses": dict(statuses),

@@ -16,7 +16,7 @@ BENCHMARKS = {"plant": "toolkit.bench", "verify": "toolkit.bench", "design": "to
 RANGES = {"seconds": Number(0.0, 3600.0, low_open=True), "rollout_seconds": Number(0.0, 3600.0, low_open=True),
           "repeats": Number(1, 1000, integer=True), "rollouts": Number(1, 10_000_000, integer=True),
           "workers": Number(1, 256, integer=True), "campaign": Number(0, 10_000_000, integer=True),
-          "samples": Number(1, 10_000_000, integer=True), "design_samples": Number(1, 10_000_000, integer=True)}
+          "samples": Number(1, 10_000_000, integer=True), "full_samples": Number(1, 10_000_000, integer=True), "design_samples": Number(1, 10_000_000, integer=True)}
 
 
 def run(args) -> int:

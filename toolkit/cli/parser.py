@@ -222,6 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("campaign")
     g.add_argument("--samples", type=int, default=512, help="multibody samples per timed campaign (LocalCluster of 2 workers)")
     g.add_argument("--design-samples", type=int, default=128, help="design-plant samples per timed campaign")
+    g.add_argument("--full-samples", dest="full_samples", type=int, default=256,
+                   help="campaign: samples of the full-horizon rate (--controller)")
     g.add_argument("--controller", default="pid+cbf",
                    help="campaign: the controller of the full-horizon rate (its samples run the whole 20 s); campaign-phases: the controller profiled")
     p.set_defaults(run="toolkit.cli.bench:run")
