@@ -34,7 +34,12 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from toolkit.compiled import native, replay
 from toolkit.io import merge_json
+from verification import campaign, constraints, sampling
+from verification.store import ResultStore, schema
+from verification.summary import Aggregator
+from verification.verify import constraint_names
 
 PHASES = ("compiled_loop", "stop_scan", "record", "margins", "states", "performance", "vdot_post", "summarise", "other")
 
@@ -63,9 +68,6 @@ class _Timers:
 @contextlib.contextmanager
 def _instrumented(timers: _Timers):
     """The campaign worker's functions wrapped with ``timers`` (module attributes, restored after)."""
-    from toolkit.compiled import native, replay
-    from verification import campaign, constraints
-
     rollout_mod = importlib.import_module("toolkit.compiled.rollout")  # the package exports a function of that name
     targets = [
         (native._NativeCaller, "__call__", "compiled_loop"),
@@ -93,11 +95,6 @@ def _median(values) -> float:
 
 def bench_phases(controller: str = "pid+cbf", samples: int = 64, seed: int = 0) -> dict:
     """Per-sample phase medians [ms] of both paths on the same samples (see the module docstring)."""
-    from verification import campaign, sampling
-    from verification.store import ResultStore, schema
-    from verification.summary import Aggregator
-    from verification.verify import constraint_names
-
     specs = {path: campaign.CampaignSpec(case="case2", controller=controller, plant="multibody", seed=seed, samples=samples,
                                          path=path) for path in ("record", "summary")}
     per: dict[str, dict[str, list[float]]] = {path: defaultdict(list) for path in specs}
