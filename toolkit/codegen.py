@@ -11,7 +11,8 @@ compiled closed loop, the NMPC and the tuning share.
 * **key**: SHA-256 of :data:`CODEGEN_VERSION`, CasADi's version, the compiler's command and
   version line, the flags, the CPU's model and feature flags (what ``-march=native`` compiles
   for: a cache shared between machines keeps one artifact per CPU type), the serialised
-  Functions and which of them also get their ``Function.jacobian()`` (``jacobians=``: those are
+  Functions and which of them also get their ``Function.jacobian()`` (``jacobians=``) or their
+  one-direction reverse mode ``Function.reverse(1)`` (``reverses=``: both are
   built only on a cache miss; CasADi's version, in the key, fixes what they are). Same problem,
   same key: a second run, or a second process, does not recompile.
 * **writing**: the library is compiled to a temporary file beside its final name and renamed
@@ -130,9 +131,11 @@ class Artifact:
 
 
 def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Path | None = None,
-                      compiler: str | None = None, jacobians: Sequence[int] = ()) -> Artifact:
+                      compiler: str | None = None, jacobians: Sequence[int] = (), reverses: Sequence[int] = ()) -> Artifact:
     """C for ``functions`` (exported by name) compiled into one shared library, cached by key;
-    ``jacobians``: indices of functions whose ``jacobian()`` (named ``jac_<name>``) is exported too.
+    ``jacobians``: indices of functions whose ``jacobian()`` (named ``jac_<name>``) is exported too;
+    ``reverses``: indices of functions whose ``reverse(1)`` (a vector-Jacobian product, named
+    ``adj1_<name>``) is exported too.
 
     On a compiler problem the returned artifact has ``path`` None and the ``reason``; the warning
     line says so once."""
@@ -147,6 +150,8 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
         h.update(fn.serialize().encode())
     if jacobians:
         h.update(f"jacobians {sorted(jacobians)}".encode())
+    if reverses:
+        h.update(f"reverses {sorted(reverses)}".encode())
     key = h.hexdigest()[:24]
     prefix = f"{stem}_{key}"
 
@@ -174,7 +179,7 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
     with tempfile.TemporaryDirectory(dir=directory, prefix=f".{stem}-") as tmp:
         c_file = f"{prefix}.c"
         cg = ca.CodeGenerator(c_file, {"with_header": False})
-        for fn in list(functions) + [functions[i].jacobian() for i in sorted(jacobians)]:
+        for fn in _with_derivatives(functions, jacobians, reverses):
             cg.add(fn)
         cg.generate(tmp + os.sep)
         partial = Path(tmp) / "out.so"
@@ -216,15 +221,24 @@ def _run_with_progress(argv: list[str], label: str, timeout: float) -> subproces
 
 
 def compile_cached(functions: Sequence[ca.Function], stem: str, compiler: str | None = None,
-                   directory: Path | None = None, jacobians: Sequence[int] = ()) -> tuple[list[ca.Function], Artifact]:
+                   directory: Path | None = None, jacobians: Sequence[int] = (),
+                   reverses: Sequence[int] = ()) -> tuple[list[ca.Function], Artifact]:
     """The Functions as compiled externals (same names, inputs and outputs) and their artifact,
-    followed by the Jacobians of ``functions[i]`` for i in ``jacobians`` (sorted); uncompiled
+    followed by the Jacobians of ``functions[i]`` for i in ``jacobians`` (sorted), then their
+    ``reverse(1)`` for i in ``reverses`` (sorted); uncompiled
     (expanded to SX where they allow it) when the artifact has no library."""
-    art = compile_functions(functions, stem, directory=directory, compiler=compiler, jacobians=jacobians)
+    art = compile_functions(functions, stem, directory=directory, compiler=compiler, jacobians=jacobians, reverses=reverses)
     if not art.compiled:
-        return [_uncompiled(f) for f in list(functions) + [functions[i].jacobian() for i in sorted(jacobians)]], art
-    names = [f.name() for f in functions] + [f"jac_{functions[i].name()}" for i in sorted(jacobians)]
+        return [_uncompiled(f) for f in _with_derivatives(functions, jacobians, reverses)], art
+    names = ([f.name() for f in functions] + [f"jac_{functions[i].name()}" for i in sorted(jacobians)]
+             + [f"adj1_{functions[i].name()}" for i in sorted(reverses)])
     return [ca.external(name, str(art.path)) for name in names], art
+
+
+def _with_derivatives(functions: Sequence[ca.Function], jacobians: Sequence[int], reverses: Sequence[int]) -> list[ca.Function]:
+    """``functions``, then the Jacobians of those in ``jacobians``, then the reverse(1) of those in ``reverses``."""
+    return (list(functions) + [functions[i].jacobian() for i in sorted(jacobians)]
+            + [functions[i].reverse(1) for i in sorted(reverses)])
 
 
 def _uncompiled(f: ca.Function) -> ca.Function:
