@@ -2,10 +2,12 @@
 
 The same rollouts as :class:`toolkit.tuning.objective.Objective`, built from the compiled loop's
 disturbance-free period Function (``CompiledLoop.period_free``, the twin's RK4 around the
-generated ABA, the inner loop and the law) with ``mapaccum`` over the horizon, every case mapped
-over two threads. The gains enter through each case's loop-constant vector c (the law's
-parameters, the inner-loop gains, the plant's runtime parameters): the graph's input is the
-matrix C = [c_1 .. c_n] of the cases, so derivatives split by the chain rule
+generated ABA, the inner loop and the law) with ``mapaccum`` over the horizon: one compiled
+Function per case and its reverse-mode Jacobian, the cases run on two threads (the C calls
+release the GIL), combined across the cases in NumPy (the sum of the costs, the minimum of the
+margins and its soft minimum's weights). The gains enter through each case's loop-constant
+vector c (the law's parameters, the inner-loop gains, the plant's runtime parameters), so
+derivatives split by the chain rule
 
     dJ/dtheta = sum_k dJ/dc_k  dc_k/dtheta
 
@@ -40,12 +42,14 @@ What the optimiser sees, and how it matches the exact objective:
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import casadi as ca
 import numpy as np
 
 from toolkit.codegen import compile_cached
 from toolkit.compiled import get_loop
+from toolkit.compiled.native import _BufferCaller, _NativeCaller, _NativeLibrary
 from toolkit.errors import QuadloadError
 from toolkit.laws import make_controller, spec_of
 from toolkit.model.layouts import OBS
@@ -58,6 +62,12 @@ EPS_ABS = 1e-4  # smoothing of |.| in the cost's integrands [m, rad]
 KS_RHO = {"barrier_margin": 2000.0, "swing": 20.0, "tilt": 20.0, "rotor": 100.0}
 GRAPH_CONSTRAINTS = tuple(KS_RHO)  # the constraints the graph gives, in CONSTRAINT_NAMES order
 SMOOTH_CONSTRAINTS = GRAPH_CONSTRAINTS + ("stability",)  # what values() and gradients() return
+# a soft minimum's weight on a case below this (relative to their sum, 1) is dropped: below the
+# rounding of the weights themselves, so the gradient is the same to rounding; such a case's
+# derivative of that constraint is not computed
+WEIGHT_CUT = 1e-17
+VJP_UP_TO = 1  # a case needing at most this many of its 5 derivatives gets them by products, else its Jacobian
+# (measured, proposed, 20 s: one product 0.24 s of CPU, the Jacobian 0.45 s, the values 0.03 s)
 FD_STEP = 1e-6  # relative step of the central differences of c(theta) for laws not affine in their gains
 MASKED = 1e4  # a masked entry's value: above every real margin, and exp(-rho * 1e4) is 0 for every rho above
 
@@ -71,7 +81,7 @@ def _ks_min(g, rho):
 class GradientObjective:
     """J(theta) and the graph's constraints (exact values, soft-minimum gradients) on compiled
     rollouts; ``compile`` generates C for the values and the Jacobian (cached by hash, see
-    :mod:`toolkit.codegen`)."""
+    :mod:`toolkit.codegen`); ``threads``: the cases on that many threads (compiled only)."""
 
     def __init__(self, objective: Objective, compile: bool = True, threads: int = 2):
         self.objective = objective
@@ -96,36 +106,42 @@ class GradientObjective:
         self._z0 = np.array(z0s)
         self.c0 = self.constants(theta0)
         self._G = self._affine_map(theta0) if self.affine else None
-        nc, n_cases = self.loop.C.size, len(objective.cases)
-        rollout = self._rollout_function(self.loop, self._system, spec)
-        mapped = rollout.map(n_cases, "thread", max(1, threads)) if threads > 1 else rollout.map(n_cases)
-        C, weights = ca.MX.sym("C", nc, n_cases), ca.MX.sym("weights", 3)
-        T = ca.vertcat(ca.DM(np.array(tasks).T), ca.repmat(weights, 1, n_cases))
-        Y0, Z0 = ca.DM(np.array(y0s).T), ca.DM(self._z0.T).reshape((self._nz, n_cases))
-        J_cases, G_min, G_ks = mapped(Y0, Z0, C, T)
+        n_cases = len(objective.cases)
         # a "safety" case (a counterexample) enters no cost and only the safety constraints:
-        # elsewhere its entries are lifted out of the minimum's reach
-        design = np.array([case.role == "design" for case in objective.cases], float)
-        keep = np.array([[1.0 if case.role == "design" or name in SAFETY_CONSTRAINTS else 0.0 for case in objective.cases]
-                         for name in KS_RHO])
-        G_min = G_min * ca.DM(keep) + ca.DM((1.0 - keep) * MASKED)
-        G_ks = G_ks * ca.DM(keep) + ca.DM((1.0 - keep) * MASKED)
-        worst = ca.vertcat(*[ca.mmin(G_min[k, :]) for k in range(len(KS_RHO))])
-        soft = ca.vertcat(*[_ks_min(G_ks[k, :], KS_RHO[name]) for k, name in enumerate(KS_RHO)])
-        J = ca.sum2(J_cases * ca.DM(design).T)
-        # the weights are an input: one compiled artifact serves a whole Pareto sweep
-        fg = ca.Function(f"design_{spec.controller}", [C, weights], [J, worst], ["C", "weights"], ["J", "worst"])
-        smooth = ca.Function(f"design_{spec.controller}_smooth", [C, weights], [ca.vertcat(J, soft)], ["C", "weights"], ["Js"],
-                             {"ad_weight": 1.0, "ad_weight_sp": 1.0})  # reverse mode: one sweep per output
+        # elsewhere its entries are lifted out of the minimum's reach (MASKED)
+        self._design = np.array([case.role == "design" for case in objective.cases], float)
+        self._keep = np.array([[1.0 if case.role == "design" or name in SAFETY_CONSTRAINTS else 0.0 for case in objective.cases]
+                               for name in KS_RHO])
+        weights = np.array([spec.weights["w_position"], spec.weights["w_swing"], spec.weights["w_effort"]])
+        # per case, the inputs that do not depend on theta (the weights are an input of the
+        # compiled Functions: one artifact serves a whole Pareto sweep)
+        self._case_inputs = [(np.ascontiguousarray(y0s[k], float), np.ascontiguousarray(self._z0[k], float).reshape(self._nz),
+                              np.ascontiguousarray(np.concatenate([tasks[k], weights]), float)) for k in range(n_cases)]
+        rollout = self._rollout_function(self.loop, self._system, spec)
+        y0, z0 = ca.MX.sym("y0", self.loop.ny), ca.MX.sym("z0", self.loop.nz)
+        c, task = ca.MX.sym("c", self.loop.C.size), ca.MX.sym("task", 10)
+        J_k, exact_k, soft_k = rollout(y0, z0, c, task)
+        name = f"design_{spec.controller}_case"
+        # one case: (J, its exact worst margins, their soft minima over time); the smooth part
+        # (J and the soft minima) with its reverse-mode Jacobian: one sweep per output
+        fg = ca.Function(name, [y0, z0, c, task], [ca.vertcat(J_k, exact_k, soft_k)], ["y0", "z0", "c", "task"], ["Jgs"])
+        smooth = ca.Function(f"{name}_smooth", [y0, z0, c, task], [ca.vertcat(J_k, soft_k)], ["y0", "z0", "c", "task"], ["Js"],
+                             {"ad_weight": 1.0, "ad_weight_sp": 1.0})
         self.compile_info = None
+        lib = None
         if compile:
             # the Jacobian is generated only when the library is not cached (building it costs seconds)
-            (fg, _, jac), info = compile_cached([fg, smooth], f"design_{spec.controller}", jacobians=(1,))
+            (fg, _, jac, vjp), info = compile_cached([fg, smooth], name, jacobians=(1,), reverses=(1,))
             self.compile_info = info
+            lib = _NativeLibrary(info.path, info.prefix) if info.compiled else None
         else:
-            jac = smooth.jacobian()
-        self._fg, self._jac = fg, jac
-        self._w = ca.DM([spec.weights["w_position"], spec.weights["w_swing"], spec.weights["w_effort"]])
+            jac, vjp = smooth.jacobian(), smooth.reverse(1)
+        # jac: (y0, z0, c, task, nominal Js) -> (dJs/dy0, dJs/dz0, dJs/dc, dJs/dtask); vjp: (.., nominal Js,
+        # seed s) -> (s' dJs/dy0, s' dJs/dz0, s' dJs/dc, s' dJs/dtask); only the parts in c are used
+        self._fg, self._jac, self._vjp, self._lib = fg, jac, vjp, lib
+        # compiled: the cases on threads (the C calls release the GIL); the VM holds it: serial
+        self.threads = max(1, min(int(threads), n_cases)) if lib is not None else 1
+        self._last: tuple[bytes, np.ndarray] | None = None  # the per-case values at the last theta (read-only)
         self.evaluations = self.gradient_evaluations = 0
 
     # -- the controller's part: c_k(theta) -----------------------------------------------------------
@@ -137,7 +153,7 @@ class GradientObjective:
         for case in self.objective.cases:
             key = id(case.scenario)
             if key not in built:
-                sc = with_theta(case.scenario, spec, theta)
+                sc = self.objective.scenario_at(case.scenario, theta)
                 built[key] = (sc, make_controller(spec.controller, sc))
             sc, ctl = built[key]
             params = sc.plant.with_overrides(case.plant) if case.plant else sc.plant
@@ -192,6 +208,63 @@ class GradientObjective:
             return self.c0 + self._G @ (np.asarray(theta, float) - self.spec.start())
         return self.constants(np.asarray(theta, float))
 
+    def _per_case(self, C: np.ndarray, jobs: list[tuple[int, str | int]]) -> list[np.ndarray]:
+        """Case outputs at loop constants C (nc x cases), one per job (case k, what): "values":
+        (J, exact worst margins, soft minima) (9,); "jacobian": d(J, soft minima)/dc (5 x nc);
+        an output's index j: its derivative d(J, soft minima)_j/dc (1 x nc, a vector-Jacobian
+        product). The jobs run on :attr:`threads` threads, each with its own callers (work
+        arrays); results in job order."""
+        C = np.asarray(C, float)
+        out: list[np.ndarray | None] = [None] * len(jobs)
+
+        def run(indices: range) -> None:
+            callers = {}
+            for i in indices:
+                k, what = jobs[i]
+                fn = {"values": self._fg, "jacobian": self._jac}.get(what, self._vjp)
+                if fn.name() not in callers:
+                    caller = _NativeCaller(self._lib, fn.name()) if self._lib is not None else _BufferCaller(fn)
+                    res = [np.empty(fn.nnz_out(j)) for j in range(fn.n_out())]
+                    for j, r in enumerate(res):
+                        caller.bind_res(j, r)
+                    if fn is not self._fg:
+                        caller.bind_arg(4, np.empty(0))  # the nominal outputs: not used (no nonzeros)
+                    callers[fn.name()] = (caller, res)
+                caller, res = callers[fn.name()]
+                y0, z0, task = self._case_inputs[k]
+                for j, a in enumerate((y0, z0, np.ascontiguousarray(C[:, k]), task)):
+                    caller.bind_arg(j, a)
+                if fn is self._vjp:
+                    caller.bind_arg(5, np.ascontiguousarray(np.eye(fn.size1_in(5))[int(what)]))
+                caller()
+                if fn is self._fg:
+                    out[i] = res[0].copy()
+                else:  # the part in c, dense
+                    rows, cols = fn.sparsity_out(2).get_triplet()
+                    dense = np.zeros((fn.size1_out(2), fn.size2_out(2)))
+                    dense[rows, cols] = res[2]
+                    out[i] = dense if fn is self._jac else dense.T
+
+        groups = [range(i, len(jobs), self.threads) for i in range(min(self.threads, len(jobs)))]
+        if len(groups) <= 1:
+            for g in groups:
+                run(g)
+        else:
+            with ThreadPoolExecutor(max_workers=len(groups)) as pool:
+                for f in [pool.submit(run, g) for g in groups]:
+                    f.result()  # a failed call raises here
+        return out
+
+    def _case_values(self, theta: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """(9 x cases): every case's J, exact worst margins and soft minima at theta (the last
+        theta's are kept: SLSQP asks for the gradient where it has just asked for the values)."""
+        key = theta.tobytes()
+        if self._last is None or self._last[0] != key:
+            V = np.array(self._per_case(C, [(k, "values") for k in range(len(self._case_inputs))])).T
+            V.flags.writeable = False
+            self._last = (key, V)
+        return self._last[1]
+
     def values(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         """(J, :data:`SMOOTH_CONSTRAINTS` >= 0): the graph's exact worst values from the compiled
         rollouts and the stability margin. Gains the law rejects (an LQR weight set without a
@@ -203,16 +276,47 @@ class GradientObjective:
             stab = self.stability(theta)
         except QuadloadError:
             return math.nan, np.full(len(SMOOTH_CONSTRAINTS), math.nan)
-        J, g = self._fg(C, self._w)
-        return float(J), np.append(np.asarray(g, float).ravel() - self._bounds(), stab)
+        V = self._case_values(theta, C)
+        n_g = len(KS_RHO)
+        J = 0.0
+        for k in range(V.shape[1]):  # in case order, as the sum over the cases always ran
+            J += float(V[0, k] * self._design[k])
+        G = V[1:1 + n_g] * self._keep + (1.0 - self._keep) * MASKED
+        worst = np.fmin.reduce(G, axis=1)  # C's fmin, as the compiled minimum (a NaN entry is passed over)
+        return J, np.append(worst - self._bounds(), stab)
 
     def gradients(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(dJ/dtheta, d constraints/dtheta (len(SMOOTH_CONSTRAINTS) x n)): the graph's by
-        reverse-mode AD of the soft minima, the stability margin's by forward differences."""
+        reverse-mode AD of the soft minima, the stability margin's by forward differences.
+
+        Per case k the compiled Jacobian gives d(J_k, s_k)/dc_k (s_k: the case's soft minima over
+        time); across the cases J = sum of the design cases' J_k and each constraint's soft
+        minimum over the cases has d/ds_k = its softmax weight exp(-rho (s_k - min s)) / sum (a
+        masked entry: weight 0)."""
         self.gradient_evaluations += 1
         theta = np.asarray(theta, float)
-        out = self._jac(self._C(theta), self._w, 0)  # (C, weights, nominal output) -> (dJs/dC, dJs/dw)
-        dC = np.asarray(out[0], float)  # (1 + 4) x (nc * cases), column-major in C
+        C = self._C(theta)
+        V = self._case_values(theta, C)
+        n_g, n_cases = len(KS_RHO), V.shape[1]
+        S = V[1 + n_g:] * self._keep + (1.0 - self._keep) * MASKED  # the soft minima over time, masked
+        weights = np.empty((1 + n_g, n_cases))
+        weights[0] = self._design
+        for j, name in enumerate(KS_RHO):
+            e = np.exp(-KS_RHO[name] * (S[j] - np.fmin.reduce(S[j])))
+            weights[1 + j] = e / e.sum() * self._keep[j]
+        weights[weights < WEIGHT_CUT] = 0.0
+        # per case, only the outputs whose weight counts: a few by products, else the whole
+        # Jacobian (the Jacobians first: the threads share the longest jobs first)
+        jobs = [(k, "jacobian") for k in range(n_cases) if np.count_nonzero(weights[:, k]) > VJP_UP_TO]
+        jobs += [(k, int(j)) for k in range(n_cases) if np.count_nonzero(weights[:, k]) <= VJP_UP_TO
+                 for j in np.flatnonzero(weights[:, k])]
+        dcs = [np.zeros((1 + n_g, self.loop.C.size)) for _ in range(n_cases)]
+        for (k, what), part in zip(jobs, self._per_case(C, jobs)):
+            if what == "jacobian":
+                dcs[k] = part
+            else:
+                dcs[k][what] = part[0]
+        dC = np.hstack([weights[:, k:k + 1] * dcs[k] for k in range(n_cases)])  # (1 + 4) x (nc * cases), case by case
         dCdth = self.constants_jacobian(theta)
         D = dCdth.transpose(1, 0, 2).reshape(-1, theta.size)  # vec(C) column-major: case by case
         d = dC @ D
@@ -230,7 +334,7 @@ class GradientObjective:
         scenarios (exactly as :meth:`Objective.evaluate`: the law for the nominal plant)."""
         worst = math.inf
         for sc0 in self._scenarios():
-            sc = with_theta(sc0, self.spec, theta)
+            sc = self.objective.scenario_at(sc0, theta)
             worst = min(worst, -closed_loop_abscissa(make_controller(self.spec.controller, sc), system_for(sc)))
         return worst - self.spec.constraints["stability_margin"]
 
