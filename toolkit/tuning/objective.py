@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import copy
 import math
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +34,7 @@ from toolkit.simulation.run import plant_setting, run_scenario, scenario_for, sy
 from toolkit.simulation.scenario import Scenario, load_scenario, scenario_from_mapping, set_key
 from toolkit.tuning.spec import DesignSpec
 
+SCENARIOS_KEPT = 64  # scenarios with a decision vector's gains that an Objective keeps (see Objective.scenario_at)
 CONSTRAINT_NAMES = ("barrier_margin", "swing", "tilt", "rotor", "finished", "stability")
 
 
@@ -49,6 +52,25 @@ class Case:
 # what a "safety" case enters: the barrier margin only (a campaign's swing limit is Assumption 1's
 # 90 deg, not the table's 30 deg design limit, which a counterexample's push may exceed by design)
 SAFETY_CONSTRAINTS = ("barrier_margin",)
+
+
+class Recent:
+    """The values of the last ``size`` keys asked for (a bounded memo of immutable values)."""
+
+    def __init__(self, size: int):
+        self.size = int(size)
+        self._d: OrderedDict[Hashable, object] = OrderedDict()
+
+    def get(self, key: Hashable, make: Callable[[], object]):
+        """The value kept for ``key``, else ``make()`` (kept; the oldest key beyond ``size`` dropped)."""
+        if key in self._d:
+            self._d.move_to_end(key)
+            return self._d[key]
+        value = make()
+        self._d[key] = value
+        if len(self._d) > self.size:
+            self._d.popitem(last=False)
+        return value
 
 
 def with_theta(scenario: Scenario, spec: DesignSpec, theta: np.ndarray) -> Scenario:
@@ -124,6 +146,16 @@ class Objective:
         self.spec, self.compile, self.engine, self.plant = spec, compile, engine, plant
         self.cases = design_cases(scenario, spec, overrides, gains) + list(extra_cases)
         self.evaluations = 0
+        # (id of a case's scenario, theta's bytes) -> that scenario with theta's gains: the cases
+        # of one scenario, the stability constraint and its differences share them
+        self._at = Recent(SCENARIOS_KEPT)
+        self._results = Recent(SCENARIOS_KEPT)  # theta's bytes -> (J, c, rows) of evaluate (read-only)
+
+    def scenario_at(self, scenario: Scenario, theta: np.ndarray) -> Scenario:
+        """:func:`with_theta` of one of the cases' scenarios, memoised for the last
+        :data:`SCENARIOS_KEPT` (scenario, theta) pairs (a Scenario is immutable)."""
+        key = (id(scenario), np.asarray(theta, float).tobytes())
+        return self._at.get(key, lambda: with_theta(scenario, self.spec, theta))
 
     def _simulate(self, case: Case, sc: Scenario, ctl):
         """One case's trajectory with the controller ``ctl`` built for ``sc`` (the nominal plant)."""
@@ -137,7 +169,15 @@ class Objective:
 
     def evaluate(self, theta: np.ndarray, detail: bool = False, progress=None):
         """(J, c) at theta, from full rollouts (exact: no smoothing). ``detail`` adds per-case
-        numbers; ``progress()`` is called after each rollout."""
+        numbers; ``progress()`` is called after each rollout. A theta evaluated before (the
+        start, an SQP iterate kept as the best) is not simulated again: the rollouts are
+        deterministic, its numbers are returned as copies."""
+        key = np.asarray(theta, float).tobytes()
+        J, g, rows = self._results.get(key, lambda: self._evaluate(theta, progress)) if progress is None \
+            else self._evaluate(theta, progress)
+        return (J, g.copy(), copy.deepcopy(rows)) if detail else (J, g.copy())
+
+    def _evaluate(self, theta: np.ndarray, progress):
         s, w = self.spec, self.spec.weights
         self.evaluations += 1
         J = 0.0
@@ -146,7 +186,7 @@ class Objective:
         abscissa: dict[int, float] = {}  # per scenario: the law is built for its nominal plant whatever the case's
         for case in self.cases:
             try:
-                sc = with_theta(case.scenario, s, theta)
+                sc = self.scenario_at(case.scenario, theta)
                 system = system_for(sc)
                 ctl = make_controller(s.controller, scenario_for(sc, self.plant))
             except QuadloadError as exc:  # e.g. an LQR weight set with no stabilising solution
@@ -182,10 +222,10 @@ class Objective:
             for k, v in c.items():
                 if case.role == "design" or k in SAFETY_CONSTRAINTS:
                     worst[k] = min(worst[k], v)
-            if detail:
-                rows.append({"case": case.label, "status": traj.status.value, "reason": traj.reason, "cost": cost, **terms,
-                             "barrier_margin_m": margin, "peak_swing_deg": swing, "peak_tilt_deg": tilt, "rotor_margin_N": rotor})
+            rows.append({"case": case.label, "status": traj.status.value, "reason": traj.reason, "cost": cost, **terms,
+                         "barrier_margin_m": margin, "peak_swing_deg": swing, "peak_tilt_deg": tilt, "rotor_margin_N": rotor})
             if progress is not None:
                 progress()
         g = np.array([worst[k] for k in CONSTRAINT_NAMES])
-        return (J, g, rows) if detail else (J, g)
+        g.flags.writeable = False
+        return J, g, rows
