@@ -15,7 +15,6 @@ import statistics
 import time
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 
 from toolkit.buffers import bind
@@ -133,21 +132,20 @@ def bench_verify(design_samples: int = 128, multibody_samples: int = 24) -> dict
 
 def bench_design(controller: str = "proposed", repeats: int = 5) -> dict[str, float]:
     """Evaluations per second of the design objective (Cases 1 and 2, two perturbed plants each,
-    20 s rollouts): the exact cost on the compiled rollouts, the surrogate cost alone, and the
-    surrogate with its gradient (the compiled C of the CasADi graph). Medians of ``repeats``."""
-
-
+    20 s rollouts): the exact objective on the compiled rollouts, the values SQP sees (the
+    compiled per-case Functions: cost, exact margins, stability) and their gradients (the
+    compiled reverse-mode derivatives and the stability's differences). Medians of ``repeats``,
+    each at a new decision vector (the gradient at the point whose values were just asked for,
+    as SQP asks)."""
     sc = load_scenario("case1")
     spec = design_spec(sc, controller)
     obj = Objective(sc, spec)
-    theta = spec.start()
-    obj.evaluate(theta)
+    lo, hi = spec.bounds()
+    rng = np.random.default_rng(0)
+    thetas = iter([np.clip(spec.start() + 0.01 * rng.uniform(-1, 1, spec.size) * (hi - lo), lo, hi) for _ in range(3 * repeats)])
     t0 = time.perf_counter()
     go = GradientObjective(obj)
     build = time.perf_counter() - t0
-    th = ca.MX.sym("th", spec.size)
-    with_grad = ca.Function("J_grad", [th], [go.cost(th), ca.gradient(go.cost(th), th)])
-    with_grad(theta)
 
     def med(fn):
         times = []
@@ -157,9 +155,17 @@ def bench_design(controller: str = "proposed", repeats: int = 5) -> dict[str, fl
             times.append(time.perf_counter() - t)
         return statistics.median(times)
 
-    exact = med(lambda: obj.evaluate(theta))
-    surrogate = med(lambda: go.fg(theta))
-    gradient = med(lambda: with_grad(theta))
+    exact = med(lambda: obj.evaluate(next(thetas)))
+    surrogate = med(lambda: go.values(next(thetas)))
+
+    def gradient_at_a_new_point() -> float:
+        theta = next(thetas)
+        go.values(theta)
+        t = time.perf_counter()
+        go.gradients(theta)
+        return time.perf_counter() - t
+
+    gradient = statistics.median(gradient_at_a_new_point() for _ in range(repeats))
     return {
         "controller": controller, "rollouts_per_evaluation": len(obj.cases), "rollout_s": spec.duration_s,
         "exact_evaluations_per_s": 1.0 / exact, "surrogate_evaluations_per_s": 1.0 / surrogate,
