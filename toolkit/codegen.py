@@ -44,11 +44,12 @@ from pathlib import Path
 import casadi as ca
 
 from toolkit.errors import warn_once
+from toolkit.progress import PROGRESS_ENV
 from toolkit.progress import bar as progress_bar
 from toolkit.progress import mode as progress_mode
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-CACHE_ENV, COMPILER_ENV, PROGRESS_ENV = "QUADLOAD_CACHE", "QUADLOAD_CC", "QUADLOAD_PROGRESS"
+CACHE_ENV, COMPILER_ENV = "QUADLOAD_CACHE", "QUADLOAD_CC"
 DEFAULT_CACHE = REPO_ROOT / ".cache" / "quadload"
 CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared")
 CODEGEN_VERSION = "2"  # bump when the way artifacts are built changes (the key then changes with it)
