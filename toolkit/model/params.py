@@ -11,6 +11,7 @@ the twin, the compiled loop, the NMPC, the design model) is that vehicle's.
 
 from __future__ import annotations
 
+import functools
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
@@ -154,9 +155,21 @@ def load_plant_params(path: Path | str = PARAMS_PATH, overrides: Mapping[str, fl
         path, directory = files.params, "" if files.directory == ROBOT_DIR else str(files.directory)
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        text = path.read_text()
     except FileNotFoundError:
         raise QuadloadError(f"parameter file {path} not found") from None
+    params = _parse_params(str(path), text, directory)
+    return params.with_overrides(overrides) if overrides else params
+
+
+@functools.lru_cache(maxsize=16)
+def _parse_params(path_text: str, text: str, directory: str) -> PlantParams:
+    """The validated parameters of one params.toml's ``text`` (keyed by the text itself, so an
+    edited file is parsed again). PlantParams is frozen: the cache hands out one immutable
+    object. Every scenario a design or a campaign builds reads the file (2.4 ms a parse)."""
+    path = Path(path_text)
+    try:
+        raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise QuadloadError(f"parameter file {path} is not valid TOML: {exc}") from None
     values = {}
@@ -176,8 +189,7 @@ def load_plant_params(path: Path | str = PARAMS_PATH, overrides: Mapping[str, fl
         for name in table if isinstance(table, dict) else [None]:
             if section not in known or name not in known[section]:
                 raise QuadloadError(f"parameter file {path}: unknown entry '{section}.{name}'")
-    params = _check_relations(PlantParams(**values, robot=directory))
-    return params.with_overrides(overrides) if overrides else params
+    return _check_relations(PlantParams(**values, robot=directory))
 
 
 def _check_relations(params: PlantParams) -> PlantParams:
