@@ -217,3 +217,52 @@ def test_the_pareto_sweep_starts_at_the_tables_weight_and_walks_outwards():
 
     assert sweep_order([0.1, 0.5, 1, 2, 10], 1.0) == [(1.0, None), (2.0, 1.0), (10.0, 2.0), (0.5, 1.0), (0.1, 0.5)]
     assert sweep_order([5, 0.2], 1.0) == [(0.2, None), (5.0, 0.2)]  # the nearest weight stands in for the table's
+
+
+@pytest.mark.parametrize("controller", ["proposed", "energy", "pid", "lqr"])
+def test_gains_set_on_edited_tables_alone_equal_a_full_validation(controller):
+    """with_theta's fast path (only the law's table and [inner_loop] checked again) gives the
+    scenario a full scenario_from_mapping gives, at seeded points of the design bounds; a gain
+    out of its table's range is refused by both."""
+    import copy
+    import dataclasses
+
+    from toolkit.simulation.scenario import scenario_from_mapping, set_key
+    from toolkit.tuning.objective import with_theta
+    from toolkit.tuning.spec import design_spec
+
+    rng = np.random.default_rng(7)
+    for case in ("case1", "case2"):
+        sc = load_scenario(case)
+        spec = design_spec(sc, controller)
+        lo, hi = spec.bounds()
+        for _ in range(3):
+            theta = lo + (hi - lo) * rng.uniform(size=lo.size)
+            fast = with_theta(sc, spec, theta)
+            raw = copy.deepcopy(dict(sc.raw))
+            for key, value in spec.overrides(theta):
+                if key.startswith("inner_loop."):
+                    current = list(raw["inner_loop"][key.split(".", 1)[1]])
+                    current[0] = current[1] = value
+                    value = current
+                set_key(raw, key, value, source="design")
+            full = scenario_from_mapping(raw, sc.path)
+            assert fast.raw == full.raw and fast.tables == full.tables and fast.inner == full.inner
+            for f in dataclasses.fields(full):
+                assert repr(getattr(fast, f.name)) == repr(getattr(full, f.name)), f.name
+            assert fast.digest() == full.digest()
+            for table in {key.split(".")[0] for key, _ in spec.overrides(theta)}:  # edited: copies, never the original's
+                assert fast.raw[table] is not sc.raw[table] and fast.raw[table] != sc.raw[table]
+    # an inner-loop gain out of InnerLoopGains' range: refused on the fast path too
+    sc = load_scenario("case1")
+    spec = design_spec(sc, "proposed")
+    bad, k = spec.start().copy(), 0
+    for v in spec.variables:
+        if v.key.startswith("inner_loop."):
+            bad[k] = -1.0  # a negative attitude gain
+            break
+        k += v.size
+    else:
+        pytest.fail("the proposed law's design vector has no inner-loop gain")
+    with pytest.raises(QuadloadError, match="inner_loop|k_"):
+        with_theta(sc, spec, bad)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
@@ -115,7 +115,25 @@ def rollout(scenario: Scenario, controller, *, y0=None, plant_params=None, monit
     compiled says so (one line) and runs on the reference path. Same trajectory as the
     reference loop to rounding, same ExitStatus and reason.
     """
+    return prepare_rollout(scenario, controller, y0=y0, plant_params=plant_params, monitors=monitors, compile=compile,
+                           controller_params=controller_params).run()
 
+
+@dataclasses.dataclass(frozen=True)
+class PreparedRollout:
+    """A :func:`rollout` with everything built (the loop, the law, the sample's constants):
+    ``run()`` only runs it. ``threadable``: ``run()`` of several of them may go on threads at
+    once (the compiled loop, each run with its own callers, C calls without the GIL); False for
+    the reference path's fallback (Python and CasADi's VM: run them one after the other)."""
+
+    run: Callable[[], Rollout]
+    threadable: bool
+
+
+def prepare_rollout(scenario: Scenario, controller, *, y0=None, plant_params=None, monitors: Sequence[ca.Function] = (),
+                    compile: bool = True, controller_params: str = "matched") -> PreparedRollout:
+    """:func:`rollout` in two steps: this one builds (CasADi work: keep it on one thread), the
+    returned ``run()`` runs."""
     _check_controller_params(controller_params)
     params = _params_of(scenario, plant_params)
     named = isinstance(controller, str)
@@ -123,12 +141,13 @@ def rollout(scenario: Scenario, controller, *, y0=None, plant_params=None, monit
     reason = compilable(probe)
     if reason is not None:
         warn_once(reason)
-        return _reference_rollout(scenario, controller, params, y0, monitors, controller_params if named else "object")
+        mode = controller_params if named else "object"
+        return PreparedRollout(lambda: _reference_rollout(scenario, controller, params, y0, monitors, mode), threadable=False)
     system = build_system(_fixed_part(params, scenario.plant), 1.0 / scenario.rates.plant_hz)
     loop = get_loop(system, probe, scenario.rates, monitors, compile, drag=scenario.wind.drag)
     mode = controller_params if named else "nominal"
     sample = _sample(loop, scenario, controller if named else None, params, y0, mode, probe)
-    return _run_full(loop, scenario, sample)
+    return PreparedRollout(lambda: _run_full(loop, scenario, sample), threadable=True)
 
 
 def _fixed_part(params: PlantParams, like: PlantParams) -> PlantParams:

@@ -15,7 +15,7 @@ import json
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -261,6 +261,41 @@ def load_scenario(case: str | Path, overrides: Sequence[str] = (), plant_overrid
     if plant_overrides:
         raw.setdefault("plant", {}).update(plant_overrides)
     return scenario_from_mapping(raw, path)
+
+
+def with_tables(scenario: Scenario, edits: Mapping[str, Mapping]) -> Scenario:
+    """``scenario`` with keys of some tables set (``edits``: table -> {key: value}, each key one
+    that exists, as ``--set`` would take it), validated as :func:`scenario_from_mapping` would.
+
+    When every edited table is a law's or ``[inner_loop]`` and the reference is a set point (the
+    only cross-field rule on ``[inner_loop]``, the reference's acceleration warning, then does not
+    apply), only those tables are checked again and the rest of ``scenario`` is kept: what
+    ``quadload design`` does to every candidate gain set, 10x faster than re-reading the whole
+    mapping (tests/test_scenario.py checks the two give equal scenarios). Anything else goes
+    through :func:`scenario_from_mapping`."""
+    laws = law_tables()
+    sub = {t: copy.deepcopy(scenario.raw[t]) for t in edits if t in scenario.raw and isinstance(scenario.raw[t], dict)}
+    fast = len(sub) == len(edits) and not scenario.reference.moving and all(t in laws or t == "inner_loop" for t in edits)
+    if not fast:
+        raw = copy.deepcopy(dict(scenario.raw))
+        for t, values in edits.items():
+            for k, v in values.items():
+                set_key(raw, f"{t}.{k}", v, source="design")
+        return scenario_from_mapping(raw, scenario.path)
+    for t, values in edits.items():
+        for k, v in values.items():
+            set_key(sub, f"{t}.{k}", v, source="design")
+    raw, tables, inner = dict(scenario.raw), dict(scenario.tables), scenario.inner
+    for t, table in sub.items():
+        if t == "inner_loop":
+            values = check_table(table, "inner_loop", INNER_SCHEMA)
+            values["max_rate"] = values.pop("max_rate_rad_s")
+            inner = InnerLoopGains(**values)
+        else:
+            check_table(table, t, laws[t])
+            tables[t] = copy.deepcopy(table)
+        raw[t] = table
+    return replace(scenario, inner=inner, tables=tables, raw=raw)
 
 
 def scenario_from_mapping(raw: dict, path: Path) -> Scenario:

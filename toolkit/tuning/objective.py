@@ -18,22 +18,26 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
-from toolkit.compiled import rollout
+from toolkit.compiled import prepare_rollout
 from toolkit.errors import QuadloadError
 from toolkit.laws import make_controller
 from toolkit.model.barrier import box_margin
 from toolkit.model.design import DesignModel
 from toolkit.model.linearise import closed_loop_linearisation
 from toolkit.simulation.run import plant_setting, run_scenario, scenario_for, system_for
-from toolkit.simulation.scenario import Scenario, load_scenario, scenario_from_mapping, set_key
+from toolkit.simulation.scenario import Scenario, load_scenario, scenario_from_mapping, with_tables
+from toolkit.simulation.trajectory import Trajectory
 from toolkit.tuning.spec import DesignSpec
 
+THREADS = min(2, os.cpu_count() or 1)  # rollouts of one evaluation at once
 SCENARIOS_KEPT = 64  # scenarios with a decision vector's gains that an Objective keeps (see Objective.scenario_at)
 CONSTRAINT_NAMES = ("barrier_margin", "swing", "tilt", "rotor", "finished", "stability")
 
@@ -74,16 +78,17 @@ class Recent:
 
 
 def with_theta(scenario: Scenario, spec: DesignSpec, theta: np.ndarray) -> Scenario:
-    """``scenario`` with the decision vector's gains set (validated like any scenario)."""
-    raw = copy.deepcopy(dict(scenario.raw))
+    """``scenario`` with the decision vector's gains set (validated like any scenario; only the
+    edited tables again when that is all that can change, :func:`with_tables`)."""
+    edits: dict[str, dict] = {}
     for key, value in spec.overrides(theta):
-        if key.startswith("inner_loop."):
-            name = key.split(".", 1)[1]
-            current = list(raw["inner_loop"][name])
+        table, name = key.split(".", 1)
+        if table == "inner_loop":  # the tuned gain is the roll and pitch axes' value
+            current = list(scenario.raw["inner_loop"][name])
             current[0] = current[1] = value
             value = current
-        set_key(raw, key, value, source="design")
-    return scenario_from_mapping(raw, scenario.path)
+        edits.setdefault(table, {})[name] = value
+    return with_tables(scenario, edits)
 
 
 def design_cases(scenario: Scenario, spec: DesignSpec, overrides=(), gains=()) -> list[Case]:
@@ -157,15 +162,38 @@ class Objective:
         key = (id(scenario), np.asarray(theta, float).tobytes())
         return self._at.get(key, lambda: with_theta(scenario, self.spec, theta))
 
-    def _simulate(self, case: Case, sc: Scenario, ctl):
-        """One case's trajectory with the controller ``ctl`` built for ``sc`` (the nominal plant)."""
+    def _prepare(self, case: Case, sc: Scenario, ctl) -> tuple[Callable[[], Trajectory], bool]:
+        """One case's run of the controller ``ctl`` built for ``sc`` (the nominal plant), built:
+        (a call that runs it and gives the trajectory, whether such calls may run on threads)."""
         if self.engine == "compiled":
-            return rollout(sc, ctl, plant_params=case.plant or None, compile=self.compile).trajectory
+            prepared = prepare_rollout(sc, ctl, plant_params=case.plant or None, compile=self.compile)
+            return (lambda: prepared.run().trajectory), prepared.threadable
         # the plant's reference loop (pin.aba on the multibody plant) on the true plant, the controller built for the nominal one
         true = copy.deepcopy(dict(sc.raw))
         true["plant"] = {**true.get("plant", {}), **case.plant}
         sc_true = scenario_from_mapping(true, sc.path)
-        return run_scenario(sc_true, ctl, plant=self.plant)
+        return (lambda: run_scenario(sc_true, ctl, plant=self.plant)), False
+
+    @staticmethod
+    def _run_all(runs: list[tuple[Callable[[], Trajectory], bool]], progress=None) -> list[Trajectory]:
+        """The trajectories of ``runs`` (from :meth:`_prepare`), in order: on :data:`THREADS`
+        threads when every one may run on a thread, else one after the other. ``progress()``
+        after each finished run (on the calling thread)."""
+        if len(runs) < 2 or THREADS < 2 or not all(threadable for _, threadable in runs):
+            out = []
+            for run, _ in runs:
+                out.append(run())
+                if progress is not None:
+                    progress()
+            return out
+        with ThreadPoolExecutor(max_workers=min(THREADS, len(runs))) as pool:
+            futures = [pool.submit(run) for run, _ in runs]
+            out = []
+            for f in futures:
+                out.append(f.result())  # a failed run raises here
+                if progress is not None:
+                    progress()
+            return out
 
     def evaluate(self, theta: np.ndarray, detail: bool = False, progress=None):
         """(J, c) at theta, from full rollouts (exact: no smoothing). ``detail`` adds per-case
@@ -184,17 +212,27 @@ class Objective:
         worst = dict.fromkeys(CONSTRAINT_NAMES, math.inf)
         rows = []
         abscissa: dict[int, float] = {}  # per scenario: the law is built for its nominal plant whatever the case's
+        # every case built first, one after the other (CasADi work); the runs on up to THREADS
+        # threads (the compiled loop's C calls release the GIL); then summed in case order, so
+        # the numbers are the serial loop's
+        built: list[tuple] = []
         for case in self.cases:
             try:
                 sc = self.scenario_at(case.scenario, theta)
                 system = system_for(sc)
                 ctl = make_controller(s.controller, scenario_for(sc, self.plant))
+                built.append((sc, system, ctl, *self._prepare(case, sc, ctl)))
             except QuadloadError as exc:  # e.g. an LQR weight set with no stabilising solution
+                built.append((str(exc),))
+        trajectories = iter(self._run_all([b[3:] for b in built if len(b) > 1], progress))
+        for case, b in zip(self.cases, built):
+            if len(b) == 1:
                 worst["finished"] = -1.0
-                rows.append({"case": case.label, "error": str(exc)})
+                rows.append({"case": case.label, "error": b[0]})
                 J += 1e6
                 continue
-            traj = self._simulate(case, sc, ctl)
+            sc, system, ctl = b[:3]
+            traj = next(trajectories)
             hover = system.params.total_mass * system.params.gravity
             terms = trajectory_terms(traj, sc.task.set_point, hover)
             finished = traj.finished and traj.t[-1] >= s.duration_s - 1e-9
@@ -224,8 +262,6 @@ class Objective:
                     worst[k] = min(worst[k], v)
             rows.append({"case": case.label, "status": traj.status.value, "reason": traj.reason, "cost": cost, **terms,
                          "barrier_margin_m": margin, "peak_swing_deg": swing, "peak_tilt_deg": tilt, "rotor_margin_N": rotor})
-            if progress is not None:
-                progress()
         g = np.array([worst[k] for k in CONSTRAINT_NAMES])
         g.flags.writeable = False
         return J, g, rows
