@@ -462,3 +462,77 @@ def test_view_once_is_headless_safe(monkeypatch, capsys):
     assert code == 0, out
     assert "simulated case1 / pid" in out and "simulated case1 / proposed" in out
     assert "meshcat viewer: open http://127.0.0.1:" in out and "played once" in out
+
+
+def _animation_frame_by_frame(scene):
+    """The animation as meshcat's own per-frame API builds it (the code before the batched
+    tracks): the independent computation the batched one is held to."""
+    from meshcat.animation import Animation
+
+    from toolkit.viz.scene import _PathOnly, _unscaled
+
+    anim = Animation(default_framerate=scene.fps)
+    root = _PathOnly(("meshcat",))
+    end = scene.duration() * scene.fps
+    for run in scene.runs:
+        base = scene.run_path(run.label)
+        keys = [(float(run.time[k] * scene.fps), k) for k in range(run.n)]
+        if keys[-1][0] < end - 1e-6:
+            keys.append((end, run.n - 1))
+        for frame_no, k in keys:
+            with anim.at_frame(root, frame_no) as frame:
+                frame[f"{base}/quad"].set_transform(run.quad[k])
+                frame[f"{base}/payload"].set_transform(run.payload[k])
+                cable = frame[f"{base}/cable"]
+                cable.set_transform(_unscaled(run.cable[k]))
+                cable.set_property("scale", "vector3", [1.0, 1.0, float(np.linalg.norm(run.cable[k][:3, 2]))])
+        for j, (_, b) in enumerate(scene.trail_pieces(run)):
+            piece = f"{base}/trail/{j:03d}"
+            for frame_no, shown in ((0.0, b == 0), (float(run.time[b] * scene.fps), True), (end, True)):
+                with anim.at_frame(root, frame_no) as frame:
+                    frame[piece].set_property("visible", "boolean", shown)
+    return anim
+
+
+def test_batched_animation_equals_meshcats_frame_by_frame_one(short_run, system):
+    """Scene.animation fills the tracks at once (batched quaternions): the lowered animation is
+    equal, value for value, to meshcat's per-frame set_transform, for two runs of different
+    lengths (one held on its last pose); and the packed bytes are umsgpack's."""
+    from meshcat.commands import SetAnimation
+
+    longer = run_scenario(load_scenario("case1", ["duration_s=1.5"]), "lqr", system)
+    scene = Scene([("proposed", short_run), ("lqr", longer)], k_c=(5, 5, 2.5))
+    fast, slow = scene.animation().lower(), _animation_frame_by_frame(scene).lower()
+    assert fast == slow
+    keys = [k for clip in fast for t in clip["clip"]["tracks"] for k in t["keys"] if t["type"] == "quaternion"]
+    assert len(keys) > 100  # the comparison covered real frames
+    for precision in ("single", "double"):  # every command of the page, packed by msgpack and by meshcat's umsgpack
+        lowered = []
+
+        class Lowered(CommandRecorder):
+            def send(self, command):
+                lowered.append(command.lower())
+                super().send(command)
+
+        rec = Lowered(float_precision=precision)
+        scene.draw(rec.visualizer())
+        rec.send(SetAnimation(scene.animation(), play=True, repetitions=1))
+        assert len(rec.commands) == len(lowered) > 10
+        assert rec.commands == [umsgpack.packb(c, force_float_precision=precision) for c in lowered]
+
+
+def test_js_quaternions_are_meshcats_at_random_rotations():
+    """js_quaternions against meshcat's per-matrix js_quaternion at seeded random rotations and
+    the awkward ones (identity, half turns: eigenvalue ties, w = 0)."""
+    from meshcat.animation import js_quaternion
+
+    from toolkit.viz.scene import js_quaternions
+
+    rng = np.random.default_rng(3)
+    poses = [mtf.random_rotation_matrix(rng.uniform(size=3)) for _ in range(200)]
+    poses += [np.eye(4), np.diag([1.0, -1.0, -1.0, 1.0]), np.diag([-1.0, 1.0, -1.0, 1.0]), mtf.rotation_matrix(np.pi, (1, 1, 0))]
+    for p in poses:
+        p[:3, 3] = rng.normal(size=3)
+    got = js_quaternions(np.array(poses))
+    for p, q in zip(poses, got):
+        assert list(q) == js_quaternion(p)

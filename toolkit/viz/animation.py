@@ -20,6 +20,7 @@ import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import msgpack
 import umsgpack
 from meshcat import Visualizer
 from meshcat.commands import SetAnimation
@@ -33,15 +34,29 @@ from toolkit.viz.scene import DEFAULT_FPS, ROOT, Scene
 HELP_NOTE = "drag: orbit, right-drag: pan, scroll: zoom; Open Controls > Animations: play, pause, scrub"
 
 
+def _ext(obj):
+    """msgpack's form of meshcat's umsgpack.Ext (its numpy arrays)."""
+    if isinstance(obj, umsgpack.Ext):
+        return msgpack.ExtType(obj.type, obj.data)
+    raise TypeError(f"cannot pack {type(obj).__name__}")
+
+
 class CommandRecorder:
-    """A meshcat window that keeps every command, msgpack-packed, instead of sending it."""
+    """A meshcat window that keeps every command, msgpack-packed, instead of sending it.
+
+    Packed by msgpack's C packer to the bytes meshcat's own ``umsgpack.packb(...,
+    force_float_precision=...)`` gives (tests/test_viz.py compares them on a whole scene);
+    umsgpack is pure Python, and packing was half of writing a comparison page."""
 
     def __init__(self, float_precision: str = "single"):
+        if float_precision not in ("single", "double"):
+            raise QuadloadError(f"float_precision = {float_precision!r} must be 'single' or 'double'")
         self.commands: list[bytes] = []
         self.float_precision = float_precision
+        self._packer = msgpack.Packer(use_single_float=float_precision == "single", use_bin_type=True, default=_ext)
 
     def send(self, command) -> None:
-        self.commands.append(umsgpack.packb(command.lower(), force_float_precision=self.float_precision))
+        self.commands.append(self._packer.pack(command.lower()))
 
     def visualizer(self) -> Visualizer:
         return Visualizer(window=self)

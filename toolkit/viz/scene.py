@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import meshcat.geometry as mg
 import numpy as np
-from meshcat.animation import Animation
+from meshcat.animation import Animation, AnimationClip, AnimationTrack
 from meshcat.path import Path as MeshcatPath
 
 from toolkit.errors import QuadloadError
@@ -271,19 +271,47 @@ class Scene:
             keys = [(float(run.time[k] * self.fps), k) for k in range(run.n)]  # keyframe times are in frames
             if keys[-1][0] < end - 1e-6:
                 keys.append((end, run.n - 1))
-            for frame_no, k in keys:
-                with anim.at_frame(root, frame_no) as frame:
-                    frame[f"{base}/quad"].set_transform(run.quad[k])
-                    frame[f"{base}/payload"].set_transform(run.payload[k])
-                    cable = frame[f"{base}/cable"]
-                    cable.set_transform(_unscaled(run.cable[k]))
-                    cable.set_property("scale", "vector3", [1.0, 1.0, float(np.linalg.norm(run.cable[k][:3, 2]))])
+            frames, rows = [f for f, _ in keys], [k for _, k in keys]
+            if any(b < a for a, b in zip(frames, frames[1:])):
+                raise QuadloadError(f"run '{run.label}': its frame times decrease (the trajectory's time must not)")
+            # the tracks meshcat's frame-by-frame set_transform builds (position, then quaternion;
+            # the cable's scale after), filled at once: the same values (tests/test_viz.py)
+            cable = np.array([_unscaled(m) for m in run.cable])
+            scale = [[1.0, 1.0, float(np.linalg.norm(m[:3, 2]))] for m in run.cable]
+            for name, poses, extra in (("quad", run.quad, None), ("payload", run.payload, None), ("cable", cable, scale)):
+                clip = anim.clips.setdefault(root.path.append(f"{base}/{name}"), AnimationClip(fps=anim.default_framerate))
+                tracks = [("position", "vector3", list(poses[:, :3, 3])), ("quaternion", "quaternion", list(js_quaternions(poses)))]
+                for prop, jstype, values in tracks + ([("scale", "vector3", extra)] if extra is not None else []):
+                    track = clip.tracks.setdefault(prop, AnimationTrack(prop, jstype))
+                    track.frames.extend(frames)
+                    track.values.extend([list(values[k]) for k in rows])
             for j, (_, b) in enumerate(self.trail_pieces(run)):
                 piece = f"{base}/trail/{j:03d}"
                 for frame_no, shown in ((0.0, b == 0), (float(run.time[b] * self.fps), True), (end, True)):
                     with anim.at_frame(root, frame_no) as frame:
                         frame[piece].set_property("visible", "boolean", shown)
         return anim
+
+
+def js_quaternions(poses: np.ndarray) -> np.ndarray:
+    """(n, 4) quaternions [x, y, z, w] of (n, 4, 4) homogeneous poses: meshcat's
+    ``animation.js_quaternion`` (transformations.quaternion_from_matrix, the eigenvector of
+    Bar-Itzhack's K with the largest eigenvalue, w >= 0) for every pose in one batched ``eigh``;
+    the same numbers as its per-matrix calls (tests/test_viz.py)."""
+    M = np.asarray(poses, dtype=np.float64)[:, :4, :4]
+    m = {(i, j): M[:, i, j] for i in range(3) for j in range(3)}
+    z = np.zeros(len(M))
+    K = np.stack([
+        np.stack([m[0, 0] - m[1, 1] - m[2, 2], z, z, z], axis=-1),
+        np.stack([m[0, 1] + m[1, 0], m[1, 1] - m[0, 0] - m[2, 2], z, z], axis=-1),
+        np.stack([m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], m[2, 2] - m[0, 0] - m[1, 1], z], axis=-1),
+        np.stack([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], m[0, 0] + m[1, 1] + m[2, 2]], axis=-1),
+    ], axis=-2)
+    K /= 3.0
+    w, V = np.linalg.eigh(K)
+    q = V[np.arange(len(M)), :, np.argmax(w, axis=-1)][:, [3, 0, 1, 2]]  # (w, x, y, z), as quaternion_from_matrix
+    q[q[:, 0] < 0.0] *= -1.0
+    return q[:, [1, 2, 3, 0]]
 
 
 class _PathOnly:
