@@ -156,3 +156,17 @@ def test_runs_in_worker_processes_give_the_serial_report(report, tmp_path):
             for label, row in rows[plant].items():
                 assert untimed(parallel["cases"][case][plant][label]) == untimed(row), (case, plant, label)
     assert parallel["claims"] == serial["claims"]
+
+
+def test_calibrated_runs_only_for_the_controllers_asked(tmp_path):
+    """plan_runs gives every controller its calibrated run by default and only the named ones
+    when asked (the demo asks for the laws the paper reports); paper and tuned runs are kept."""
+    from toolkit.reproduction.report import plan_runs
+
+    names = ["proposed", "pid", "nmpc"]
+    (tmp_path / "pid.toml").write_text("[pid]\n")
+    every = [r.label for r in plan_runs(names, (), tmp_path, CALIBRATED)]
+    assert every == names + [f"{c}-calibrated" for c in names] + ["pid-tuned"]
+    some = [r.label for r in plan_runs(names, (), tmp_path, CALIBRATED, calibrated_controllers=["proposed"])]
+    assert some == names + ["proposed-calibrated", "pid-tuned"]
+    assert [r.label for r in plan_runs(names, (), None, None, calibrated_controllers=["proposed"])] == names

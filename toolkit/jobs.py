@@ -17,9 +17,10 @@ from toolkit.errors import QuadloadError
 from toolkit.io import write_json
 from toolkit.laws import controller_names, spec_of
 from toolkit.reproduction.claims import paper_law
-from toolkit.reproduction.report import reproduce
+from toolkit.reproduction.report import CASES, reproduce
 from toolkit.simulation import metrics
 from toolkit.simulation.figures import run_figures
+from toolkit.simulation.paper_metrics import load_paper
 from toolkit.simulation.run import plant_setting, run_scenario, scenario_for
 from toolkit.simulation.scenario import SCENARIO_DIR, load_scenario
 from toolkit.simulation.trajectory import save_trajectory
@@ -122,9 +123,16 @@ def demo(out: Path, names: list[str] | None, design_budget: int, full: bool = Fa
         shipped_design(tunable, out / "design", log=lambda s: log("  " + s))
         if tunable:
             live_tuning(tunable[0], design_budget, out / "design" / "live", log=lambda s: log("  " + s))
-    log("quadload demo (3/4): the paper's Cases 1-3, every controller with the paper's, the calibrated and the tuned gains, "
+    # the calibrated gains exist to hold the laws against the paper's own numbers: the demo runs
+    # them for the laws the paper reports (quadload reproduce runs every one); the NMPC's
+    # calibrated runs, 1 kHz solves in the paper's setting, were a third of the step's CPU time
+    paper = load_paper()
+    reported = [n for n in names if any(n in paper.get(case, {}) for case in CASES)]
+    log("quadload demo (3/4): the paper's Cases 1-3, every controller with the paper's and the tuned gains, "
+        f"{', '.join(reported) or 'none'} with the calibrated ones too (the laws the paper reports), "
         "in the paper's setting and on the multibody plant")
-    tables = reproduce(out / "reproduce", names, overrides, log=log, tuned=out / "design", animate=write_comparison, jobs=2)
+    tables = reproduce(out / "reproduce", names, overrides, log=log, tuned=out / "design", animate=write_comparison, jobs=2,
+                       calibrated_controllers=reported)
     for setting in dict.fromkeys(s for c in tables["claims"] for s in c["settings"]):
         rows = [c["settings"][setting] for c in tables["claims"] if setting in c["settings"]]
         log(f"  the paper's claims, {setting}: {sum(r['holds'] for r in rows)} of {len(rows)} hold in this run")

@@ -114,15 +114,18 @@ def _shown(path: Path) -> str:
         return str(path)
 
 
-def plan_runs(controllers: Sequence[str], gains: Sequence[str], tuned: Path | None, calibrated: Path | None) -> list[Run]:
-    """Every run: each controller with the paper's gains, calibrated (when the overlay is given) and
-    tuned (when ``tuned`` holds its overlay)."""
+def plan_runs(controllers: Sequence[str], gains: Sequence[str], tuned: Path | None, calibrated: Path | None,
+              calibrated_controllers: Sequence[str] | None = None) -> list[Run]:
+    """Every run: each controller with the paper's gains, calibrated (when the overlay is given;
+    only those of ``calibrated_controllers`` when that is given) and tuned (when ``tuned`` holds
+    its overlay)."""
     runs = [Run(c, c, tuple(gains), provenance=spec_of(c).gains_provenance) for c in controllers]
     if calibrated is not None:
         bands, meta = calibrated_bands(calibrated), _meta(calibrated)
         text = (f"calibrated to the paper's {meta.get('fit_case')} numbers in its own setting ({meta.get('command')}): {_shown(calibrated)}; "
                 f"its {', '.join(meta.get('setting_only', [])) or 'no'} tables apply only on plant '{meta.get('plant')}'")
-        runs += [Run(f"{c}-calibrated", c, tuple(gains), bands, text, str(calibrated)) for c in controllers]
+        runs += [Run(f"{c}-calibrated", c, tuple(gains), bands, text, str(calibrated)) for c in controllers
+                 if calibrated_controllers is None or c in calibrated_controllers]
     if tuned is not None:
         for c in controllers:
             overlay = Path(tuned) / f"{c}.toml"
@@ -151,7 +154,8 @@ def run_metrics(traj, scenario, bands: Bands) -> dict:
 def reproduce(out: Path, controllers: Sequence[str], overrides: Sequence[str] = (),
               log: Callable[[str], None] = print, animate=None, gains: Sequence[str] = (),
               tuned: Path | None = None, plants: Sequence[str] = PLANTS, calibrated: Path | None = CALIBRATED,
-              engine: str = "compiled", progress: bool = True, jobs: int = 1) -> dict:
+              engine: str = "compiled", progress: bool = True, jobs: int = 1,
+              calibrated_controllers: Sequence[str] | None = None) -> dict:
     """Run every case with every controller on every plant and write the report; returns tables.json's content.
 
     ``calibrated``: a ``quadload calibrate`` overlay (default the committed one; None: no
@@ -162,6 +166,7 @@ def reproduce(out: Path, controllers: Sequence[str], overrides: Sequence[str] = 
     ``engine``: 'compiled' runs every CasADi law on the multibody plant's compiled closed loop
     (the same trajectories as the reference loop to 1e-8, tests/test_compiled.py) and the others
     (the NMPC), and every other plant, on the reference loop; 'reference' runs all of them there.
+    ``calibrated_controllers``: the controllers that get a calibrated run (None: every one).
     ``jobs`` > 1: the runs simulated in that many spawned processes first (each writes its
     trajectory.npz; the report is then made from those files, as :func:`run_metrics` would
     from any saved run), since the NMPC's runs take most of the time."""
@@ -172,7 +177,7 @@ def reproduce(out: Path, controllers: Sequence[str], overrides: Sequence[str] = 
     plants = [plant_setting(p).name for p in plants]
     if calibrated is not None and not Path(calibrated).is_file():
         raise QuadloadError(f"calibrated gains file {calibrated} not found (quadload calibrate writes it)")
-    runs = plan_runs(controllers, gains, tuned, calibrated)
+    runs = plan_runs(controllers, gains, tuned, calibrated, calibrated_controllers)
     results: dict[str, dict[str, dict[str, dict]]] = {p: {} for p in plants}
     all_figs: list[tuple[str, Path]] = []
     anims: dict[str, str] = {}
