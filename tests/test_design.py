@@ -105,6 +105,39 @@ def test_rollout_gradient_matches_central_differences(controller):
 
 
 @pytest.mark.parametrize("controller", ["proposed", "lqr"])
+def test_adjoint_sweep_equals_reverse_mode_through_the_whole_rollout(controller):
+    """The hand-built discrete adjoint (one period's reverse derivative at a time, backwards over
+    the stored states) gives d(J, the four soft minima)/dc equal to CasADi's Jacobian of the same
+    rollout graph (reverse mode through mapaccum), every case, at the start and a seeded point:
+    1e-12 relative per output."""
+    import casadi as ca
+
+    from toolkit.tuning.gradient import GradientObjective
+    from toolkit.tuning.objective import Objective
+    from toolkit.tuning.spec import design_spec
+
+    sc = load_scenario("case1", ['design.scenarios=["case1"]', "design.perturbations=1", "design.duration_s=1.5"])
+    spec = design_spec(sc, controller)
+    go = GradientObjective(Objective(sc, spec), compile=False)
+    lo, hi = spec.bounds()
+    c = ca.MX.sym("c", go.loop.C.size)
+    for theta in (spec.start(), np.clip(spec.start() + 0.01 * np.random.default_rng(5).uniform(-1, 1, spec.size) * (hi - lo), lo, hi)):
+        C = go._C(theta)
+        _, trajectories = go._case_values(theta, C)
+        cases = list(range(C.shape[1]))
+        every = go._per_case(C, [(k, tuple(range(5))) for k in cases], trajectories)  # one sweep, five outputs
+        one_by_one = go._per_case(C, [(k, (j,)) for k in cases for j in range(5)], trajectories)  # five sweeps
+        for k in cases:
+            for got in (every[k], np.vstack(one_by_one[5 * k:5 * k + 5])):
+                y0, z0, task = go._case_inputs[k]
+                out = go.case_function(y0, z0, c, task)
+                ref = np.array(ca.Function("reverse_through_mapaccum", [c], [ca.jacobian(ca.vertcat(out[0], out[2]), c)])(C[:, k]))
+                scale = np.abs(ref).max(axis=1)
+                assert np.all(scale > 0)
+                assert np.all(np.abs(got - ref).max(axis=1) <= 1e-12 * scale), (k, np.abs(got - ref).max(axis=1) / scale)
+
+
+@pytest.mark.parametrize("controller", ["proposed", "lqr"])
 def test_differentiated_constraints_take_the_exact_values(controller):
     """The defect behind 'the gradient result fails the exact re-check': the graph gave the
     optimiser soft minima (up to 0.8 deg of swing and 0.08 N of rotor margin below the true

@@ -66,7 +66,11 @@ SMOOTH_CONSTRAINTS = GRAPH_CONSTRAINTS + ("stability",)  # what values() and gra
 # rounding of the weights themselves, so the gradient is the same to rounding; such a case's
 # derivative of that constraint is not computed
 WEIGHT_CUT = 1e-17
-VJP_UP_TO = 1  # a case needing at most this many of its 5 derivatives gets them by products, else its Jacobian
+N_OUT = 1 + len(KS_RHO)  # what a case's adjoint differentiates: J and the four soft minima
+# a case needing at most this many of its 5 derivatives gets one adjoint sweep per output, else one
+# sweep for all 5 (measured, proposed, 20 s, per case, median CPU: the values 0.029 s, one output's
+# sweep 0.109 s, all five's 0.262 s; CasADi's reverse mode through the rollout took 0.24 and 0.45 s)
+ONE_BY_ONE_UP_TO = 2
 # (measured, proposed, 20 s: one product 0.24 s of CPU, the Jacobian 0.45 s, the values 0.03 s)
 FD_STEP = 1e-6  # relative step of the central differences of c(theta) for laws not affine in their gains
 MASKED = 1e4  # a masked entry's value: above every real margin, and exp(-rho * 1e4) is 0 for every rho above
@@ -117,31 +121,31 @@ class GradientObjective:
         # compiled Functions: one artifact serves a whole Pareto sweep)
         self._case_inputs = [(np.ascontiguousarray(y0s[k], float), np.ascontiguousarray(self._z0[k], float).reshape(self._nz),
                               np.ascontiguousarray(np.concatenate([tasks[k], weights]), float)) for k in range(n_cases)]
-        rollout = self._rollout_function(self.loop, self._system, spec)
+        step, last, N = self._rollout_parts(self.loop, self._system, spec)
+        self._N = N
+        # per case: (J, its exact worst margins, their soft minima over time) and the trajectory
+        # the adjoint sweeps back over (the states after each period, the worst values per period)
+        self.case_function = self._rollout_function(self.loop, step, last, N)
+        name = f"design_{spec.controller}_case"
         y0, z0 = ca.MX.sym("y0", self.loop.ny), ca.MX.sym("z0", self.loop.nz)
         c, task = ca.MX.sym("c", self.loop.C.size), ca.MX.sym("task", 10)
-        J_k, exact_k, soft_k = rollout(y0, z0, c, task)
-        name = f"design_{spec.controller}_case"
-        # one case: (J, its exact worst margins, their soft minima over time); the smooth part
-        # (J and the soft minima) with its reverse-mode Jacobian: one sweep per output
-        fg = ca.Function(name, [y0, z0, c, task], [ca.vertcat(J_k, exact_k, soft_k)], ["y0", "z0", "c", "task"], ["Jgs"])
-        smooth = ca.Function(f"{name}_smooth", [y0, z0, c, task], [ca.vertcat(J_k, soft_k)], ["y0", "z0", "c", "task"], ["Js"],
-                             {"ad_weight": 1.0, "ad_weight_sp": 1.0})
+        J_k, exact_k, soft_k, Y, Z, M = self.case_function(y0, z0, c, task)
+        fg = ca.Function(name, [y0, z0, c, task], [ca.vertcat(J_k, exact_k, soft_k), Y, Z, M], ["y0", "z0", "c", "task"],
+                         ["Jgs", "Y", "Z", "M"])
+        # the adjoint for one output and for all five (one sweep for several outputs shares the
+        # periods' recomputed forward passes; a case that needs only a few takes them one by one)
+        adjoints = [self._adjoint_function(self.loop, step, last, N, f"{name}_adjoint{d}", d) for d in (1, N_OUT)]
         self.compile_info = None
         lib = None
-        if compile:
-            # the Jacobian is generated only when the library is not cached (building it costs seconds)
-            (fg, _, jac, vjp), info = compile_cached([fg, smooth], name, jacobians=(1,), reverses=(1,))
+        if compile:  # (uncompiled: CasADi's VM on the MX graphs)
+            (fg, *adjoints), info = compile_cached([fg, *adjoints], f"{name}_adj")
             self.compile_info = info
             lib = _NativeLibrary(info.path, info.prefix) if info.compiled else None
-        else:
-            jac, vjp = smooth.jacobian(), smooth.reverse(1)
-        # jac: (y0, z0, c, task, nominal Js) -> (dJs/dy0, dJs/dz0, dJs/dc, dJs/dtask); vjp: (.., nominal Js,
-        # seed s) -> (s' dJs/dy0, s' dJs/dz0, s' dJs/dc, s' dJs/dtask); only the parts in c are used
-        self._fg, self._jac, self._vjp, self._lib = fg, jac, vjp, lib
+        self._fg, self._adjoints, self._lib = fg, dict(zip((1, N_OUT), adjoints)), lib
         # compiled: the cases on threads (the C calls release the GIL); the VM holds it: serial
         self.threads = max(1, min(int(threads), n_cases)) if lib is not None else 1
-        self._last: tuple[bytes, np.ndarray] | None = None  # the per-case values at the last theta (read-only)
+        # the per-case values and trajectories at the last theta (read-only)
+        self._last: tuple[bytes, np.ndarray, list] | None = None
         self.evaluations = self.gradient_evaluations = 0
 
     # -- the controller's part: c_k(theta) -----------------------------------------------------------
@@ -208,42 +212,39 @@ class GradientObjective:
             return self.c0 + self._G @ (np.asarray(theta, float) - self.spec.start())
         return self.constants(np.asarray(theta, float))
 
-    def _per_case(self, C: np.ndarray, jobs: list[tuple[int, str | int]]) -> list[np.ndarray]:
+    def _per_case(self, C: np.ndarray, jobs: list[tuple[int, object]], trajectories: list | None = None) -> list:
         """Case outputs at loop constants C (nc x cases), one per job (case k, what): "values":
-        (J, exact worst margins, soft minima) (9,); "jacobian": d(J, soft minima)/dc (5 x nc);
-        an output's index j: its derivative d(J, soft minima)_j/dc (1 x nc, a vector-Jacobian
-        product). The jobs run on :attr:`threads` threads, each with its own callers (work
-        arrays); results in job order."""
+        ((J, exact worst margins, soft minima) (9,), and the trajectory (Y, Z, M) the adjoint
+        needs); a tuple of output indices (0: J, 1-4: the soft minima; 1 or all 5 of them):
+        their derivatives d/dc (len x nc) by an adjoint sweep over ``trajectories[k]``. The jobs
+        run on :attr:`threads` threads, each with its own callers (work arrays); results in job
+        order."""
         C = np.asarray(C, float)
-        out: list[np.ndarray | None] = [None] * len(jobs)
+        out: list = [None] * len(jobs)
 
         def run(indices: range) -> None:
             callers = {}
             for i in indices:
                 k, what = jobs[i]
-                fn = {"values": self._fg, "jacobian": self._jac}.get(what, self._vjp)
+                fn = self._fg if what == "values" else self._adjoints[len(what)]
                 if fn.name() not in callers:
                     caller = _NativeCaller(self._lib, fn.name()) if self._lib is not None else _BufferCaller(fn)
-                    res = [np.empty(fn.nnz_out(j)) for j in range(fn.n_out())]
-                    for j, r in enumerate(res):
-                        caller.bind_res(j, r)
-                    if fn is not self._fg:
-                        caller.bind_arg(4, np.empty(0))  # the nominal outputs: not used (no nonzeros)
-                    callers[fn.name()] = (caller, res)
-                caller, res = callers[fn.name()]
+                    callers[fn.name()] = caller
+                caller = callers[fn.name()]
+                res = [np.empty(fn.nnz_out(j)) for j in range(fn.n_out())]  # fresh: values keep their trajectory
+                for j, r in enumerate(res):
+                    caller.bind_res(j, r)
                 y0, z0, task = self._case_inputs[k]
-                for j, a in enumerate((y0, z0, np.ascontiguousarray(C[:, k]), task)):
+                args = [y0, z0, np.ascontiguousarray(C[:, k]), task] + ([] if what == "values" else self._seeds(trajectories[k], what))
+                for j, a in enumerate(args):
                     caller.bind_arg(j, a)
-                if fn is self._vjp:
-                    caller.bind_arg(5, np.ascontiguousarray(np.eye(fn.size1_in(5))[int(what)]))
                 caller()
-                if fn is self._fg:
-                    out[i] = res[0].copy()
-                else:  # the part in c, dense
-                    rows, cols = fn.sparsity_out(2).get_triplet()
-                    dense = np.zeros((fn.size1_out(2), fn.size2_out(2)))
-                    dense[rows, cols] = res[2]
-                    out[i] = dense if fn is self._jac else dense.T
+                if what == "values":
+                    for r in res:
+                        r.flags.writeable = False
+                    out[i] = res
+                else:
+                    out[i] = res[0].reshape(fn.size2_out(0), fn.size1_out(0))  # (nc x D), column-major: rows of (D, nc)
 
         groups = [range(i, len(jobs), self.threads) for i in range(min(self.threads, len(jobs)))]
         if len(groups) <= 1:
@@ -255,15 +256,17 @@ class GradientObjective:
                     f.result()  # a failed call raises here
         return out
 
-    def _case_values(self, theta: np.ndarray, C: np.ndarray) -> np.ndarray:
-        """(9 x cases): every case's J, exact worst margins and soft minima at theta (the last
-        theta's are kept: SLSQP asks for the gradient where it has just asked for the values)."""
+    def _case_values(self, theta: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, list]:
+        """(9 x cases) every case's J, exact worst margins and soft minima at theta, and each
+        case's trajectory (Y, Z, M) (the last theta's are kept: SLSQP asks for the gradient
+        where it has just asked for the values)."""
         key = theta.tobytes()
         if self._last is None or self._last[0] != key:
-            V = np.array(self._per_case(C, [(k, "values") for k in range(len(self._case_inputs))])).T
+            res = self._per_case(C, [(k, "values") for k in range(len(self._case_inputs))])
+            V = np.array([r[0] for r in res]).T
             V.flags.writeable = False
-            self._last = (key, V)
-        return self._last[1]
+            self._last = (key, V, [r[1:] for r in res])
+        return self._last[1], self._last[2]
 
     def values(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         """(J, :data:`SMOOTH_CONSTRAINTS` >= 0): the graph's exact worst values from the compiled
@@ -276,7 +279,7 @@ class GradientObjective:
             stab = self.stability(theta)
         except QuadloadError:
             return math.nan, np.full(len(SMOOTH_CONSTRAINTS), math.nan)
-        V = self._case_values(theta, C)
+        V = self._case_values(theta, C)[0]
         n_g = len(KS_RHO)
         J = 0.0
         for k in range(V.shape[1]):  # in case order, as the sum over the cases always ran
@@ -296,7 +299,7 @@ class GradientObjective:
         self.gradient_evaluations += 1
         theta = np.asarray(theta, float)
         C = self._C(theta)
-        V = self._case_values(theta, C)
+        V, trajectories = self._case_values(theta, C)
         n_g, n_cases = len(KS_RHO), V.shape[1]
         S = V[1 + n_g:] * self._keep + (1.0 - self._keep) * MASKED  # the soft minima over time, masked
         weights = np.empty((1 + n_g, n_cases))
@@ -305,17 +308,17 @@ class GradientObjective:
             e = np.exp(-KS_RHO[name] * (S[j] - np.fmin.reduce(S[j])))
             weights[1 + j] = e / e.sum() * self._keep[j]
         weights[weights < WEIGHT_CUT] = 0.0
-        # per case, only the outputs whose weight counts: a few by products, else the whole
-        # Jacobian (the Jacobians first: the threads share the longest jobs first)
-        jobs = [(k, "jacobian") for k in range(n_cases) if np.count_nonzero(weights[:, k]) > VJP_UP_TO]
-        jobs += [(k, int(j)) for k in range(n_cases) if np.count_nonzero(weights[:, k]) <= VJP_UP_TO
-                 for j in np.flatnonzero(weights[:, k])]
+        # per case, the outputs whose weight counts: one adjoint sweep each when they are few
+        # (at most ONE_BY_ONE_UP_TO), else one sweep for all five; each seeded with the
+        # derivative of its soft minimum over time by the instants (softmax weights of M's rows)
+        jobs = []
+        for k in range(n_cases):
+            outputs = tuple(int(j) for j in np.flatnonzero(weights[:, k]))
+            jobs += [(k, (j,)) for j in outputs] if len(outputs) <= ONE_BY_ONE_UP_TO else [(k, tuple(range(N_OUT)))]
+        jobs.sort(key=lambda job: -len(job[1]))  # the longest first: the threads share them out
         dcs = [np.zeros((1 + n_g, self.loop.C.size)) for _ in range(n_cases)]
-        for (k, what), part in zip(jobs, self._per_case(C, jobs)):
-            if what == "jacobian":
-                dcs[k] = part
-            else:
-                dcs[k][what] = part[0]
+        for (k, outputs), part in zip(jobs, self._per_case(C, jobs, trajectories)):
+            dcs[k][list(outputs)] = part
         dC = np.hstack([weights[:, k:k + 1] * dcs[k] for k in range(n_cases)])  # (1 + 4) x (nc * cases), case by case
         dCdth = self.constants_jacobian(theta)
         D = dCdth.transpose(1, 0, 2).reshape(-1, theta.size)  # vec(C) column-major: case by case
@@ -359,10 +362,32 @@ class GradientObjective:
         m = self.spec.constraints
         return np.array([m["min_barrier_margin"], -m["max_swing_deg"], -m["max_tilt_deg"], m["rotor_margin"]])
 
+    def _seeds(self, trajectory, outputs: tuple[int, ...]) -> list[np.ndarray]:
+        """The adjoint's inputs beyond (y0, z0, c, task) for one case's trajectory (Y, Z, M from
+        its values) and the outputs to differentiate (0: J, 1-4: the soft minima): Y, Z, each
+        period's seed (5 x D, column-major, one column per output) and the last row's (4 x D).
+        J is the sum of the periods' stage costs (seed 1 on each); a soft minimum
+        s_j = -(1/rho) log sum_k exp(-rho M_jk) has ds_j/dM_jk = its softmax weight."""
+        Y, Z, M = trajectory
+        N, D = self._N, len(outputs)
+        M = M.reshape(N + 1, len(KS_RHO)).T  # column-major (4, N + 1): the periods, then the last row
+        sig = np.zeros((N, D, N_OUT))  # period, output, row of the period's outputs
+        last = np.zeros((D, len(KS_RHO)))
+        for col, d in enumerate(outputs):
+            if d == 0:
+                sig[:, col, 0] = 1.0
+                continue
+            name = GRAPH_CONSTRAINTS[d - 1]
+            e = np.exp(-KS_RHO[name] * (M[d - 1] - np.fmin.reduce(M[d - 1])))
+            w = e / e.sum()
+            sig[:, col, d], last[col, d - 1] = w[:N], w[N]
+        return [Y, Z, np.ascontiguousarray(sig.ravel()), np.ascontiguousarray(last.ravel())]
+
     @staticmethod
-    def _rollout_function(loop, system, spec) -> ca.Function:
-        """One rollout: (y0, z0, c, task = (R_d, k_c, hover force, weights)) -> (J, the worst
-        barrier margin, -swing, -tilt and rotor margin over time (exact), and their soft minima)."""
+    def _rollout_parts(loop, system, spec) -> tuple[ca.Function, ca.Function, int]:
+        """(step, last, N): one control period ``step(y, z, c, t, task) -> (y+, z+, (stage cost,
+        the period's worst barrier margin, -swing, -tilt, rotor margin))``; the trajectory's last
+        row (t = duration) ``last(y_N, z_N, c, task) -> its four worst values``; N periods."""
         P, dt = loop.P, loop.dt
         N = int(round(spec.duration_s / (P * dt)))
         f_max = system.params.thrust_max
@@ -383,16 +408,69 @@ class GradientObjective:
         dF = F - ca.vertcat(0, 0, hover)
         stage = dt * ca.sum2(w_pos * t_sub * pos + w_swing * t_sub * swing) + w_eff * P * dt * ca.sumsqr(dF)
         step = ca.Function("design_period", [y, z, cc, tk, task], [y_end, z_end, ca.vertcat(stage, _worst_of(O, S, k_c, f_max))])
+        # the trajectory's last row (t = duration): the next period's first plant step, as the
+        # compiled loop computes it
+        nxt = loop.period_free(y, z, cc, ca.MX.zeros(6, P), loop.own_reference(cc))
+        last = ca.Function("design_last_row", [y, z, cc, task], [_worst_of(nxt[3][:, 0], nxt[5][:, 0], task[3:6], f_max)])
+        return step, last, N
+
+    @staticmethod
+    def _rollout_function(loop, step: ca.Function, last: ca.Function, N: int) -> ca.Function:
+        """One rollout: (y0, z0, c, task = (R_d, k_c, hover force, weights)) -> (J, the worst
+        barrier margin, -swing, -tilt and rotor margin over time (exact), their soft minima, and
+        the trajectory: Y (ny x N) and Z (nz x N) the states after each period, M (4 x N+1) each
+        period's worst values and the last row's)."""
+        P, dt = loop.P, loop.dt
         roll = step.mapaccum("design_rollout", N, [0, 1], [0, 1])
         y0, z0, c, tsk = ca.MX.sym("y0", loop.ny), ca.MX.sym("z0", loop.nz), ca.MX.sym("c", loop.C.size), ca.MX.sym("task", 10)
         res = roll(y0, z0, ca.repmat(c, 1, N), ca.DM(np.arange(N) * P * dt).T, ca.repmat(tsk, 1, N))
-        # the trajectory's last row (t = duration): the next period's first plant step, as the
-        # compiled loop computes it
-        last = loop.period_free(res[0][:, -1], res[1][:, -1], c, ca.MX.zeros(6, P), loop.own_reference(c))
-        M = ca.horzcat(res[2][1:, :], _worst_of(last[3][:, 0], last[5][:, 0], tsk[3:6], f_max))
+        M = ca.horzcat(res[2][1:, :], last(res[0][:, -1], res[1][:, -1], c, tsk))
         exact = ca.vertcat(*[ca.mmin(M[k, :]) for k in range(4)])
         soft = ca.vertcat(*[_ks_min(M[k, :], KS_RHO[name]) for k, name in enumerate(KS_RHO)])
-        return ca.Function("design_case", [y0, z0, c, tsk], [ca.sum2(res[2][0, :]), exact, soft])
+        return ca.Function("design_case", [y0, z0, c, tsk], [ca.sum2(res[2][0, :]), exact, soft, res[0], res[1], M])
+
+    @staticmethod
+    def _adjoint_function(loop, step: ca.Function, last: ca.Function, N: int, name: str, D: int) -> ca.Function:
+        """The discrete adjoint of one rollout in D directions: (y0, z0, c, task, Y, Z, sig
+        (5 D x N: each period's 5 x D seed, column-major), sig_last (4 D)) -> dc (nc x D), the
+        derivative of sum_k sig_k^T out_k + sig_last^T last by c (out_k: period k's stage cost
+        and four worst values, last: the last row's four worst values).
+
+        Backwards over the periods, k = N-1 .. 0, with lambda the state adjoint (ny + nz x D):
+
+            lambda_k = (d x_{k+1}/d x_k)^T lambda_{k+1} + (d out_k/d x_k)^T sig_k
+            dc      += (d x_{k+1}/d c)^T lambda_{k+1}   + (d out_k/d c)^T sig_k
+
+        (one period's reverse-mode derivative each, its forward pass recomputed from the stored
+        y_k, z_k): the work memory of one period, not the whole rollout's tape that reverse mode
+        through ``mapaccum`` keeps (tests/test_design.py checks it against that Jacobian)."""
+        nc, n_w = loop.C.size, len(KS_RHO)
+        rev, rev_last = step.reverse(D), last.reverse(D)
+        ly, lz, dc = ca.MX.sym("ly", loop.ny, D), ca.MX.sym("lz", loop.nz, D), ca.MX.sym("dc", nc, D)
+        yk, zk, tk, sig = ca.MX.sym("y", loop.ny), ca.MX.sym("z", loop.nz), ca.MX.sym("t"), ca.MX.sym("sig", N_OUT * D)
+        ck, tsk = ca.MX.sym("c", nc), ca.MX.sym("task", 10)
+        nom = [ca.MX(rev.sparsity_in(5 + i)) for i in range(3)]  # the nominal outputs it asks for: none, in practice
+        if any(n.nnz() for n in nom):  # the derivative reuses a nominal output: give it the real ones
+            nom = step(yk, zk, ck, tk, tsk)
+        sens = rev(yk, zk, ck, tk, tsk, *nom, ly, lz, ca.reshape(sig, N_OUT, D))
+        back_step = ca.Function(f"{name}_period", [ly, lz, dc, yk, zk, tk, sig, ck, tsk], [sens[0], sens[1], dc + sens[2]])
+        sweep = back_step.mapaccum(f"{name}_sweep", N, [0, 1, 2], [0, 1, 2])
+
+        y0, z0, c, task = ca.MX.sym("y0", loop.ny), ca.MX.sym("z0", loop.nz), ca.MX.sym("c", nc), ca.MX.sym("task", 10)
+        Y, Z = ca.MX.sym("Y", loop.ny, N), ca.MX.sym("Z", loop.nz, N)
+        S, s_last = ca.MX.sym("sig", N_OUT * D, N), ca.MX.sym("sig_last", n_w * D)
+        nom_last = [ca.MX(rev_last.sparsity_in(4))]
+        if nom_last[0].nnz():
+            nom_last = [last(Y[:, N - 1], Z[:, N - 1], c, task)]
+        end = rev_last(Y[:, N - 1], Z[:, N - 1], c, task, *nom_last, ca.reshape(s_last, n_w, D))
+        backwards = list(range(N - 1, -1, -1))
+        Y_start, Z_start = ca.horzcat(y0, Y[:, :N - 1]), ca.horzcat(z0, Z[:, :N - 1])  # each period's starting state
+        t = ca.DM(np.arange(N) * loop.P * loop.dt).T
+        res = sweep(end[0], end[1], end[2], Y_start[:, backwards], Z_start[:, backwards], t[:, backwards], S[:, backwards],
+                    ca.repmat(c, 1, N), ca.repmat(task, 1, N))
+        dc_total = ca.densify(res[2][:, (N - 1) * D:])
+        return ca.Function(name, [y0, z0, c, task, Y, Z, S, s_last], [dc_total], ["y0", "z0", "c", "task", "Y", "Z", "sig", "sig_last"],
+                           ["dc"])
 
 
 def _worst_of(O, S, k_c, f_max):

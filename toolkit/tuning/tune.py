@@ -1,6 +1,6 @@
 """``quadload design``: tune one controller, write its gains as a TOML overlay and the record.
 
-Gradient-based (SQP on the compiled CasADi graph of the rollouts and its reverse-mode Jacobian,
+Gradient-based (SQP on the compiled CasADi graph of the rollouts and its discrete adjoint,
 :mod:`toolkit.tuning.gradient`) for every law the compiled loop runs; derivative-free
 (differential evolution on the exact compiled rollouts) for the others, on request
 (``method='de'``), and whenever no SQP iterate passes the exact re-check. Every result is
@@ -78,7 +78,7 @@ def tune(case: str, controller: str, overrides=(), gains=(), method: str | None 
     if method == "sqp":
         go = GradientObjective(objective)
         if go.compile_info is not None:
-            log(f"  rollout cost, constraints and their Jacobian compiled to C in {go.compile_info.seconds:.1f} s"
+            log(f"  rollout cost, constraints and their adjoint compiled to C in {go.compile_info.seconds:.1f} s"
                 f"{' (cached)' if go.compile_info.cached else ''}")
         scale = np.maximum(np.abs(theta0), (hi - lo) / 100)
         phases = 2 if start is None and g0.min() < 0 else 1  # a feasibility phase first from an infeasible start
