@@ -3,15 +3,17 @@
 The same rollouts as :class:`toolkit.tuning.objective.Objective`, built from the compiled loop's
 disturbance-free period Function (``CompiledLoop.period_free``, the twin's RK4 around the
 generated ABA, the inner loop and the law) with ``mapaccum`` over the horizon: one compiled
-Function per case and its reverse-mode Jacobian, the cases run on two threads (the C calls
-release the GIL), combined across the cases in NumPy (the sum of the costs, the minimum of the
+Function per case that also returns the trajectory (the states after each period, each period's
+worst values), and its discrete adjoint (:meth:`GradientObjective._adjoint_function`: backwards
+over the periods from those states, for one output or all five), the cases run on two threads
+(the C calls release the GIL), combined across the cases in NumPy (the sum of the costs, the minimum of the
 margins and its soft minimum's weights). The gains enter through each case's loop-constant
 vector c (the law's parameters, the inner-loop gains, the plant's runtime parameters), so
 derivatives split by the chain rule
 
     dJ/dtheta = sum_k dJ/dc_k  dc_k/dtheta
 
-into the rollouts' part (reverse-mode AD through the compiled graph, one sweep per output) and
+into the rollouts' part (the adjoint sweep, reverse-mode AD one period at a time) and
 the controller's part: c_k(theta) is affine for a law that declares ``gradient_tuning`` (its
 matrix is taken once, from unit steps, and checked at a random point) and is differentiated by
 central differences of the law's own construction otherwise (the LQR's Riccati solve: a few
