@@ -135,15 +135,18 @@ class GradientObjective:
         fg = ca.Function(name, [y0, z0, c, task], [ca.vertcat(J_k, exact_k, soft_k), Y, Z, M], ["y0", "z0", "c", "task"],
                          ["Jgs", "Y", "Z", "M"])
         # the adjoint for one output and for all five (one sweep for several outputs shares the
-        # periods' recomputed forward passes; a case that needs only a few takes them one by one)
-        adjoints = [self._adjoint_function(self.loop, step, last, N, f"{name}_adjoint{d}", d) for d in (1, N_OUT)]
+        # periods' recomputed forward passes; a case that needs only a few takes them one by one).
+        # A single case needs all five always (each soft minimum over the cases is its own): no
+        # one-output sweep to compile
+        directions = (N_OUT,) if n_cases == 1 else (1, N_OUT)
+        adjoints = [self._adjoint_function(self.loop, step, last, N, f"{name}_adjoint{d}", d) for d in directions]
         self.compile_info = None
         lib = None
         if compile:  # (uncompiled: CasADi's VM on the MX graphs)
             (fg, *adjoints), info = compile_cached([fg, *adjoints], f"{name}_adj")
             self.compile_info = info
             lib = _NativeLibrary(info.path, info.prefix) if info.compiled else None
-        self._fg, self._adjoints, self._lib = fg, dict(zip((1, N_OUT), adjoints)), lib
+        self._fg, self._adjoints, self._lib = fg, dict(zip(directions, adjoints)), lib
         # compiled: the cases on threads (the C calls release the GIL); the VM holds it: serial
         self.threads = max(1, min(int(threads), n_cases)) if lib is not None else 1
         # the per-case values and trajectories at the last theta (read-only)
@@ -316,7 +319,8 @@ class GradientObjective:
         jobs = []
         for k in range(n_cases):
             outputs = tuple(int(j) for j in np.flatnonzero(weights[:, k]))
-            jobs += [(k, (j,)) for j in outputs] if len(outputs) <= ONE_BY_ONE_UP_TO else [(k, tuple(range(N_OUT)))]
+            one_by_one = 1 in self._adjoints and len(outputs) <= ONE_BY_ONE_UP_TO
+            jobs += [(k, (j,)) for j in outputs] if one_by_one else [(k, tuple(range(N_OUT)))]
         jobs.sort(key=lambda job: -len(job[1]))  # the longest first: the threads share them out
         dcs = [np.zeros((1 + n_g, self.loop.C.size)) for _ in range(n_cases)]
         for (k, outputs), part in zip(jobs, self._per_case(C, jobs, trajectories)):
