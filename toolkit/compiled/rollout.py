@@ -122,12 +122,9 @@ def rollout(scenario: Scenario, controller, *, y0=None, plant_params=None, monit
 @dataclasses.dataclass(frozen=True)
 class PreparedRollout:
     """A :func:`rollout` with everything built (the loop, the law, the sample's constants):
-    ``run()`` only runs it. ``threadable``: ``run()`` of several of them may go on threads at
-    once (the compiled loop, each run with its own callers, C calls without the GIL); False for
-    the reference path's fallback (Python and CasADi's VM: run them one after the other)."""
+    ``run()`` only runs it (each call with its own callers: runs may go on threads)."""
 
     run: Callable[[], Rollout]
-    threadable: bool
 
 
 def prepare_rollout(scenario: Scenario, controller, *, y0=None, plant_params=None, monitors: Sequence[ca.Function] = (),
@@ -142,12 +139,12 @@ def prepare_rollout(scenario: Scenario, controller, *, y0=None, plant_params=Non
     if reason is not None:
         warn_once(reason)
         mode = controller_params if named else "object"
-        return PreparedRollout(lambda: _reference_rollout(scenario, controller, params, y0, monitors, mode), threadable=False)
+        return PreparedRollout(lambda: _reference_rollout(scenario, controller, params, y0, monitors, mode))
     system = build_system(_fixed_part(params, scenario.plant), 1.0 / scenario.rates.plant_hz)
     loop = get_loop(system, probe, scenario.rates, monitors, compile, drag=scenario.wind.drag)
     mode = controller_params if named else "nominal"
     sample = _sample(loop, scenario, controller if named else None, params, y0, mode, probe)
-    return PreparedRollout(lambda: _run_full(loop, scenario, sample), threadable=True)
+    return PreparedRollout(lambda: _run_full(loop, scenario, sample))
 
 
 def _fixed_part(params: PlantParams, like: PlantParams) -> PlantParams:

@@ -18,10 +18,8 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +35,6 @@ from toolkit.simulation.scenario import Scenario, load_scenario, scenario_from_m
 from toolkit.simulation.trajectory import Trajectory
 from toolkit.tuning.spec import DesignSpec
 
-THREADS = min(2, os.cpu_count() or 1)  # rollouts of one evaluation at once
 SCENARIOS_KEPT = 64  # scenarios with a decision vector's gains that an Objective keeps (see Objective.scenario_at)
 CONSTRAINT_NAMES = ("barrier_margin", "swing", "tilt", "rotor", "finished", "stability")
 
@@ -162,38 +159,29 @@ class Objective:
         key = (id(scenario), np.asarray(theta, float).tobytes())
         return self._at.get(key, lambda: with_theta(scenario, self.spec, theta))
 
-    def _prepare(self, case: Case, sc: Scenario, ctl) -> tuple[Callable[[], Trajectory], bool]:
+    def _prepare(self, case: Case, sc: Scenario, ctl) -> Callable[[], Trajectory]:
         """One case's run of the controller ``ctl`` built for ``sc`` (the nominal plant), built:
-        (a call that runs it and gives the trajectory, whether such calls may run on threads)."""
+        a call that runs it and gives the trajectory."""
         if self.engine == "compiled":
             prepared = prepare_rollout(sc, ctl, plant_params=case.plant or None, compile=self.compile)
-            return (lambda: prepared.run().trajectory), prepared.threadable
+            return lambda: prepared.run().trajectory
         # the plant's reference loop (pin.aba on the multibody plant) on the true plant, the controller built for the nominal one
         true = copy.deepcopy(dict(sc.raw))
         true["plant"] = {**true.get("plant", {}), **case.plant}
         sc_true = scenario_from_mapping(true, sc.path)
-        return (lambda: run_scenario(sc_true, ctl, plant=self.plant)), False
+        return lambda: run_scenario(sc_true, ctl, plant=self.plant)
 
     @staticmethod
-    def _run_all(runs: list[tuple[Callable[[], Trajectory], bool]], progress=None) -> list[Trajectory]:
-        """The trajectories of ``runs`` (from :meth:`_prepare`), in order: on :data:`THREADS`
-        threads when every one may run on a thread, else one after the other. ``progress()``
-        after each finished run (on the calling thread)."""
-        if len(runs) < 2 or THREADS < 2 or not all(threadable for _, threadable in runs):
-            out = []
-            for run, _ in runs:
-                out.append(run())
-                if progress is not None:
-                    progress()
-            return out
-        with ThreadPoolExecutor(max_workers=min(THREADS, len(runs))) as pool:
-            futures = [pool.submit(run) for run, _ in runs]
-            out = []
-            for f in futures:
-                out.append(f.result())  # a failed run raises here
-                if progress is not None:
-                    progress()
-            return out
+    def _run_all(runs: list[Callable[[], Trajectory]], progress=None) -> list[Trajectory]:
+        """The trajectories of ``runs`` (from :meth:`_prepare`), in order, one after the other
+        (on two threads a 20 s evaluation took 0.69-0.78 s against 0.40-0.51 s: most of a
+        rollout is Python around the compiled loop, under the GIL). ``progress()`` after each."""
+        out = []
+        for run in runs:
+            out.append(run())
+            if progress is not None:
+                progress()
+        return out
 
     def evaluate(self, theta: np.ndarray, detail: bool = False, progress=None):
         """(J, c) at theta, from full rollouts (exact: no smoothing). ``detail`` adds per-case
@@ -212,19 +200,17 @@ class Objective:
         worst = dict.fromkeys(CONSTRAINT_NAMES, math.inf)
         rows = []
         abscissa: dict[int, float] = {}  # per scenario: the law is built for its nominal plant whatever the case's
-        # every case built first, one after the other (CasADi work); the runs on up to THREADS
-        # threads (the compiled loop's C calls release the GIL); then summed in case order, so
-        # the numbers are the serial loop's
+        # every case built first (CasADi work), then run, then summed in case order
         built: list[tuple] = []
         for case in self.cases:
             try:
                 sc = self.scenario_at(case.scenario, theta)
                 system = system_for(sc)
                 ctl = make_controller(s.controller, scenario_for(sc, self.plant))
-                built.append((sc, system, ctl, *self._prepare(case, sc, ctl)))
+                built.append((sc, system, ctl, self._prepare(case, sc, ctl)))
             except QuadloadError as exc:  # e.g. an LQR weight set with no stabilising solution
                 built.append((str(exc),))
-        trajectories = iter(self._run_all([b[3:] for b in built if len(b) > 1], progress))
+        trajectories = iter(self._run_all([b[3] for b in built if len(b) > 1], progress))
         for case, b in zip(self.cases, built):
             if len(b) == 1:
                 worst["finished"] = -1.0
