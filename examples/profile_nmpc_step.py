@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from toolkit.laws.nmpc import make_nmpc
+from toolkit.laws.nmpc.ocp_sqp import QP_WARM_START
 from toolkit.simulation.run import run_scenario, system_for
 from toolkit.simulation.scenario import load_scenario
 
@@ -53,12 +54,13 @@ def profile(calls: int) -> dict[str, float]:
         "empty ctypes call (get_status)": median_us(lambda: lib.d_ocp_qp_ipm_get_status(qp.ws, ctypes.byref(status)), calls),
     }
 
-    def warm_solve():
+    def warm_solve(level=QP_WARM_START):
         qp.set_solution()
-        qp.set_warm_start(2)
+        qp.set_warm_start(level)
         qp.solve()
 
-    res["HPIPM warm-started solve (as in the loop)"] = median_us(warm_solve, calls)
+    res[f"HPIPM warm-started solve (as in the loop: level {QP_WARM_START})"] = median_us(warm_solve, calls)
+    res["HPIPM warm-started solve, level 2 (before the hot start)"] = median_us(lambda: warm_solve(2), calls)
     for it in (1, 2, 3, 4):
         lib.d_ocp_qp_ipm_arg_set_iter_max(ctypes.byref(ctypes.c_int(it)), qp.arg)
 

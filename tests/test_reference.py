@@ -17,6 +17,7 @@ from toolkit.compiled import rollout
 from toolkit.errors import QuadloadError
 from toolkit.laws import make_controller, spec_of
 from toolkit.laws.energy import ENERGY_P, energy_law, energy_lyapunov
+from toolkit.laws.nmpc import ocp_sqp
 from toolkit.model.barrier import box_of
 from toolkit.model.design import design_model
 from toolkit.model.kinematics import eta, obs_from_design, swing_of_acceleration
@@ -36,15 +37,28 @@ GOLDEN_DIR = Path(__file__).parent / "data"
 SAME_LEVEL_TOL, CROSS_LEVEL_TOL = 1e-12, 1e-7
 
 
-def _golden() -> tuple[dict, float]:
+def _warm_start(record) -> int:
+    """The HPIPM warm start level a record's NMPC ran with (records before the hot start: 2)."""
+    return int(record["nmpc_qp_warm_start"]) if "nmpc_qp_warm_start" in record.files else 2
+
+
+def _records() -> dict:
+    return {str(np.load(f)["numerics"]): np.load(f) for f in sorted(GOLDEN_DIR.glob("setpoint_golden-*.npz"))}
+
+
+def _golden(law: str = "") -> tuple[dict, float]:
     """This CPU level's record of the set-point runs and its tolerance (another level's record,
-    with the cross-level tolerance, when there is none for this one)."""
-    own = GOLDEN_DIR / f"setpoint_golden-{numerics_class()}.npz"
-    if own.is_file():
-        golden = np.load(own)
-        assert str(golden["numerics"]) == numerics_class()
-        return golden, SAME_LEVEL_TOL
-    return np.load(sorted(GOLDEN_DIR.glob("setpoint_golden-*.npz"))[0]), CROSS_LEVEL_TOL
+    with the cross-level tolerance, when there is none for this one). For the NMPC, a record
+    counts only if its NMPC ran with today's HPIPM warm start (``ocp_sqp.QP_WARM_START``): the
+    hot start moved the NMPC's runs by up to 1e-6 (tests/data/make_setpoint_golden.py), so a
+    level whose record predates it is compared with a level whose record does not."""
+    records = _records()
+    usable = {k: r for k, r in records.items() if law != "nmpc" or _warm_start(r) == ocp_sqp.QP_WARM_START}
+    assert usable, f"no set-point record ran the NMPC with warm start {ocp_sqp.QP_WARM_START}: re-record (make_setpoint_golden.py)"
+    own = usable.get(numerics_class())
+    if own is not None:
+        return own, SAME_LEVEL_TOL
+    return usable[sorted(usable)[0]], CROSS_LEVEL_TOL
 WIDE = Corridor(np.full((1, 3), -50.0), np.full((1, 3), 50.0), np.zeros(0))
 W = np.array([[0, 0, 0], [0, 0, 2], [10, 0, 2], [12, 2, 2], [12, 8, 2], [12, 8, 2], [12, 8, 0]], float)
 T = np.array([0, 4, 10.5, 12.5, 17.5, 20.5, 24.5])
@@ -168,14 +182,26 @@ def _record(traj) -> np.ndarray:
 
 def test_the_set_point_records_of_two_cpu_levels_differ_only_in_the_last_bits():
     """The records are one run on two machines: equal to the cross-level tolerance (what the test
-    falls back to on a third level), and each names the level it was taken on."""
-    records = {str(np.load(f)["numerics"]): np.load(f) for f in sorted(GOLDEN_DIR.glob("setpoint_golden-*.npz"))}
+    falls back to on a third level), and each names the level it was taken on. The NMPC's runs
+    are compared where both records ran it with the same HPIPM warm start; a record whose NMPC
+    predates the hot start (x86_64-v4's, taken on a machine this one is not) differs from one
+    after it by up to 1e-6 there and equals it everywhere else."""
+    records = _records()
     assert set(records) == {"x86_64-v3", "x86_64-v4"}
     a, b = records.values()
     assert str(a["commit"]) == str(b["commit"])
     keys = [k for k in a.files if k.count("/") == 2]
     assert keys == [k for k in b.files if k.count("/") == 2] and len(keys) == 20
-    assert max(float(np.abs(a[k] - b[k]).max()) for k in keys) < CROSS_LEVEL_TOL
+    same_nmpc = _warm_start(a) == _warm_start(b)
+    compared = [k for k in keys if same_nmpc or not k.endswith("/nmpc")]
+    assert len(compared) >= 18
+    assert max(float(np.abs(a[k] - b[k]).max()) for k in compared) < CROSS_LEVEL_TOL
+    # today's warm start has a record on some level (the NMPC's test compares with it), taken
+    # with the change tests/data keeps for re-recording
+    assert ocp_sqp.QP_WARM_START in {_warm_start(r) for r in records.values()}
+    for r in records.values():
+        if _warm_start(r) == 3:
+            assert str(r["patch"]) == (GOLDEN_DIR / "setpoint_golden-hot-start.patch").read_text()
 
 
 @pytest.mark.parametrize("case", ["case1", "case2"])
@@ -195,8 +221,9 @@ def test_constant_reference_reproduces_the_set_point_runs(case, law):
 @pytest.mark.parametrize("law", ["proposed+cbf", "nmpc"])
 def test_constant_reference_reproduces_mains_set_point_runs_of_the_newer_laws(case, law):
     """The same for the laws main added (the CBF filter, whose box is now read from the
-    reference's corridor, and the soft NMPC on HPIPM), on the reference loop."""
-    golden, tol = _golden()
+    reference's corridor, and the soft NMPC on HPIPM), on the reference loop (the NMPC against a
+    record taken with its HPIPM warm start, see _golden)."""
+    golden, tol = _golden(law)
     sc = load_scenario(case, ["duration_s=2"])
     np.testing.assert_allclose(_record(run_scenario(sc, law)), golden[f"reference/{case}/{law}"], rtol=0, atol=tol)
 

@@ -16,7 +16,18 @@ change under test, e.g.
     (cd /tmp/golden-main && PYTHONPATH=$PWD $OLDPWD/.venv/bin/python tests/data/make_setpoint_golden.py $numerics)
     cp /tmp/golden-main/tests/data/setpoint_golden-$numerics.npz tests/data/
 
-(PYTHONPATH: that checkout's toolkit, not the one the venv's editable install points at). The last
+(PYTHONPATH: that checkout's toolkit, not the one the venv's editable install points at).
+
+A change that moves the NMPC's numbers on purpose is applied to that checkout before recording,
+and the record keeps its diff (``patch``) and the HPIPM warm start level it ran with
+(``nmpc_qp_warm_start``): since the hot start (warm start 3), after ``git worktree add`` above,
+
+    git -C /tmp/golden-main apply $PWD/tests/data/setpoint_golden-hot-start.patch
+
+(the change of ``toolkit/laws/nmpc/ocp_sqp.py`` that made the hot start, against 1aab807's file).
+``tests/test_reference.py`` compares a law's runs with the record of its own level only when the
+record ran the NMPC with today's warm start level, and otherwise with another level's record that
+did, at the cross-level tolerance. The last
 bits of these numbers depend on the CPU's micro-architecture level (``toolkit.codegen.numerics_class``:
 OpenBLAS, NumPy and BLASFEO choose kernels at run time), so there is one record per level, named
 by it; the test compares to 1e-12 against its own level's record and, on a level without one,
@@ -25,6 +36,7 @@ to the measured spread between levels (tests/test_reference.py).
 
 from __future__ import annotations
 
+import functools
 import subprocess
 import sys
 from pathlib import Path
@@ -49,8 +61,13 @@ def record(traj) -> np.ndarray:
 def main(numerics: str) -> None:
     """``numerics``: this machine's :func:`toolkit.codegen.numerics_class` (the old checkout has none)."""
     OUT = Path(__file__).with_name(f"setpoint_golden-{numerics}.npz")
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent).stdout.strip()
-    out = {"commit": np.array(commit), "numerics": np.array(numerics)}
+    git = functools.partial(subprocess.run, capture_output=True, text=True, cwd=Path(__file__).parents[2])
+    commit = git(["git", "rev-parse", "HEAD"]).stdout.strip()
+    patch = git(["git", "diff", "HEAD", "--", "toolkit"]).stdout
+    from toolkit.laws.nmpc import ocp_sqp  # the checkout's (PYTHONPATH)
+
+    out = {"commit": np.array(commit), "numerics": np.array(numerics), "patch": np.array(patch),
+           "nmpc_qp_warm_start": np.array(ocp_sqp.QP_WARM_START)}
     for case in CASES:
         sc = load_scenario(case, ["duration_s=2"])
         for law in LAWS:
@@ -59,7 +76,7 @@ def main(numerics: str) -> None:
         for law in REFERENCE_ONLY:
             out[f"reference/{case}/{law}"] = record(run_scenario(sc, law))
     np.savez_compressed(OUT, **out)
-    print(f"wrote {OUT} ({OUT.stat().st_size / 1024:.0f} KiB) at {commit}")
+    print(f"wrote {OUT} ({OUT.stat().st_size / 1024:.0f} KiB) at {commit}{' with a patch' if patch else ''}")
 
 
 if __name__ == "__main__":

@@ -105,7 +105,9 @@ class OcpQp:
 
     ``nx``, ``nu``, ``nbx``, ``nbu``, ``ng``, ``ns``: per stage k = 0..N (HPIPM's dimensions).
     ``mode``: :class:`Mode`; ``tol``: the four residual tolerances; ``iter_max``; ``warm_start``
-    (0 cold, 1 primal guess from the solution arrays, 2 primal and dual); ``dual_equalities``:
+    (0 cold, 1 primal guess from the solution arrays, 2 primal and dual with every multiplier and
+    slack lifted to >= 0.1, 3 hot: the guess as it is, floored at the options ``lam0_min`` and
+    ``t0_min``); ``dual_equalities``:
     compute the dynamics' multipliers (needed to re-check stationarity); ``options``: any other
     ``d_ocp_qp_ipm_arg_set_<name>`` (an int or a float value).
 
@@ -210,7 +212,7 @@ class OcpQp:
         return bad
 
     def set_warm_start(self, level: int) -> None:
-        """0 cold, 1 primal guess, 2 primal and dual guess (from :meth:`set_solution`)."""
+        """0 cold, 1 primal guess, 2 primal and dual guess, 3 hot start (from :meth:`set_solution`)."""
         self.lib.d_ocp_qp_ipm_arg_set_warm_start(ctypes.byref(ctypes.c_int(int(level))), self.arg)
 
     def set_mask(self, which: str, stage: int, mask: np.ndarray) -> None:
@@ -230,7 +232,8 @@ class OcpQp:
     def set_solution(self) -> None:
         """Copy every bound output array into HPIPM's solution: the initial guess of the next
         :meth:`solve` when ``warm_start`` >= 1 (the constraints' slacks t stay as the last solve
-        left them; HPIPM lifts t and the multipliers to at least 0.1 with ``warm_start`` = 2)."""
+        left them; HPIPM lifts t and the multipliers to at least 0.1 with ``warm_start`` = 2, to at
+        least ``lam0_min``, ``t0_min`` with 3)."""
         self.lib.d_ocp_qp_sol_set_all(*self._outputs()[1:], self.sol)
 
     def get_all(self) -> None:

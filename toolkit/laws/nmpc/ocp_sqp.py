@@ -16,15 +16,24 @@ from toolkit.laws.nmpc.sqp import CHECK_TOL, SqpSolver
 from toolkit.model.layouts import DESIGN
 
 # HPIPM (mode, tolerance on its four residuals, iteration limit): tight (converged reference,
-# first step) and real-time. Warm start 2 (primal and dual guess, multipliers and slacks
-# lifted to >= 0.1): median 2 interior-point iterations a real-time step on Case 1 instead of 5
-# cold; hot start (3, the guess as it is) needs 1 but failed 68 of 2,000 steps (with the retry
-# below: a median of 6). SPEED hit its
-# iteration limit on 200 of 6,000 steps of Case 3 near the wall (soft constraints active), ROBUST
-# on none: a real-time QP that fails is solved again with the tight settings. 1e-10, not 1e-8: at
-# 1e-8 the soft and hard real-time inputs differed by up to 1e-5 N at seeded states.
+# first step) and real-time. SPEED hit its iteration limit on 200 of 6,000 steps of Case 3 near
+# the wall (soft constraints active), ROBUST on none: a real-time QP that fails is solved again
+# with the tight settings. 1e-10, not 1e-8: at 1e-8 the soft and hard real-time inputs differed by
+# up to 1e-5 N at seeded states.
 QP_SETTINGS = {True: (hpipm.Mode.ROBUST, 1e-10, 100), False: (hpipm.Mode.SPEED, 1e-10, 30)}
-QP_WARM_START = 2
+# The warm start, both QPs: hot start (3: the last answer's primal and dual guess and the slacks t
+# HPIPM's solution holds, each multiplier and slack floored at QP_HOT_START_FLOOR). Warm start 2
+# lifts every multiplier and slack to >= 0.1 (HPIPM's fixed threshold), which costs a second
+# interior-point iteration on almost every step: on 30 s of Case 1 (multibody plant) the real-time
+# QP took 1 iteration on 5,922 of 5,999 steps hot (mean 1.01) against 2 or more on all of them at
+# level 2 (mean 2.10), Case 2 1.04 against 2.15, Case 3 1.01 against 2.17, and no more QPs failed
+# (none on Cases 1-3; 13 against 16 on Case 3 in the tight box). Floors of 1e-6 and 1e-4 gave
+# means of 1.16 and 1.62 on Case 1. Both answers pass the same re-check: along Case 3 every
+# real-time QP solved both ways from one guess gave inputs equal to 2e-7 N (median 5e-16). A QP
+# whose hot start fails is solved again cold (the tight QP; the real-time one falls back to the
+# tight QP as before). docs/nmpc-speed.md has the measurements.
+QP_WARM_START = 3
+QP_HOT_START_FLOOR = 1e-9  # HPIPM's lam0_min and t0_min (its own default, set here so it is stated)
 QP_GUARD_BYTES = 0  # > 0: guard bytes around HPIPM's blocks (tests check HPIPM writes only its own memory)
 
 
@@ -145,7 +154,8 @@ class OcpSqp(SqpSolver):
         # var_init_scheme 1: HPIPM's initial point tailored to soft constraints (5 iterations instead
         # of 15 on Case 1's first steps, cold); the absolute formulation (SPEED_ABS) stalls with slacks
         qp = hpipm.OcpQp(self.nx, self.nu, self.nbx, self.nbu, self.ng, self.ns, mode, tol, iter_max,
-                         options={"var_init_scheme": 1}, solution=solution, guard=QP_GUARD_BYTES)
+                         options={"var_init_scheme": 1, "lam0_min": QP_HOT_START_FLOOR, "t0_min": QP_HOT_START_FLOOR},
+                         solution=solution, guard=QP_GUARD_BYTES)
         for field, (arr, off) in per_stage.items():
             qp.bind(field, arr, off)
         for k in range(N):  # one-sided: thrust and tilt rows have no lower bound, F_z no upper one
@@ -168,11 +178,15 @@ class OcpSqp(SqpSolver):
         self._tick("linearise", t0)
 
     def step(self, tight: bool) -> bool:
-        """Solve the QP (the fast configuration on the real-time path, and the tight one again if
-        that fails) and take the step; False if no answer passed the re-check."""
+        """Solve the QP (the fast configuration on the real-time path, and the tight one again,
+        cold, if that fails; the tight one hot-started and failing: the tight one cold) and take
+        the step; False if no answer passed the re-check."""
+        warm = self._warm
         if self._solve(self.tight if tight else self.fast, tight):
             return True
-        return not tight and self.fast is not self.tight and self._solve(self.tight, False)
+        if tight:  # a failed solve leaves self._warm False: the second try is cold
+            return warm and self._solve(self.tight, True)
+        return self.fast is not self.tight and self._solve(self.tight, False)
 
     def _solve(self, qp: hpipm.OcpQp, tight: bool) -> bool:
         t = time.perf_counter()
