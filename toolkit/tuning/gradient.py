@@ -44,6 +44,7 @@ What the optimiser sees, and how it matches the exact objective:
 from __future__ import annotations
 
 import math
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import casadi as ca
@@ -226,10 +227,17 @@ class GradientObjective:
         order."""
         C = np.asarray(C, float)
         out: list = [None] * len(jobs)
+        # one queue of jobs for every thread (each takes the next when its last is done: the jobs
+        # differ in length by 2.4x, so a fixed share left a thread idle)
+        queue, lock = iter(range(len(jobs))), threading.Lock()
 
-        def run(indices: range) -> None:
+        def run() -> None:
             callers = {}
-            for i in indices:
+            while True:
+                with lock:
+                    i = next(queue, None)
+                if i is None:
+                    return
                 k, what = jobs[i]
                 fn = self._fg if what == "values" else self._adjoints[len(what)]
                 if fn.name() not in callers:
@@ -251,13 +259,12 @@ class GradientObjective:
                 else:
                     out[i] = res[0].reshape(fn.size2_out(0), fn.size1_out(0))  # (nc x D), column-major: rows of (D, nc)
 
-        groups = [range(i, len(jobs), self.threads) for i in range(min(self.threads, len(jobs)))]
-        if len(groups) <= 1:
-            for g in groups:
-                run(g)
+        n_threads = min(self.threads, len(jobs))
+        if n_threads <= 1:
+            run()
         else:
-            with ThreadPoolExecutor(max_workers=len(groups)) as pool:
-                for f in [pool.submit(run, g) for g in groups]:
+            with ThreadPoolExecutor(max_workers=n_threads) as pool:
+                for f in [pool.submit(run) for _ in range(n_threads)]:
                     f.result()  # a failed call raises here
         return out
 
