@@ -171,6 +171,19 @@ def _objective(F, F_t, U, hi, lo, rho):
     return 0.5 * np.sum((F - F_t) ** 2) + rho * np.sum(np.maximum(0, np.maximum(UF - hi, -UF - lo)))
 
 
+def _random_qp(rng, trial):
+    """(F_t, U, hi, lo, rho) of a random slab set for the polytope of input_polytope(45 deg, 3.7,
+    15.3): every seventh far infeasible, every fourth with a nominal force ten times too large."""
+    U = rng.normal(size=(N_SLABS, 3))
+    U /= np.linalg.norm(U, axis=1)[:, None]
+    centre = rng.normal(size=N_SLABS) * 4 * (10 if trial % 7 == 0 else 1)
+    width = np.abs(rng.normal(size=N_SLABS)) * 3
+    F_t = rng.normal(size=3) * 5 + [0, 0, 7.5]
+    if trial % 4 == 0:
+        F_t *= 10
+    return F_t, U, centre + width, -centre + width, 1e3 * (15.3 + np.linalg.norm(F_t))
+
+
 def test_qp_matches_clarabel_on_random_problems(rng):
     """The fixed-iteration interior point against Clarabel on 300 random slab sets (some far
     infeasible, some nominal forces ten times too large): the same optimum (objective to 1e-9
@@ -182,15 +195,7 @@ def test_qp_matches_clarabel_on_random_problems(rng):
     short = ca.Function("qp_short", args, list(relaxed_qp(*args, iterations=QP_ITERATIONS - 4)))
     worst = 0.0
     for trial in range(300):
-        U = rng.normal(size=(N_SLABS, 3))
-        U /= np.linalg.norm(U, axis=1)[:, None]
-        centre = rng.normal(size=N_SLABS) * 4 * (10 if trial % 7 == 0 else 1)
-        width = np.abs(rng.normal(size=N_SLABS)) * 3
-        hi, lo = centre + width, -centre + width
-        F_t = rng.normal(size=3) * 5 + [0, 0, 7.5]
-        if trial % 4 == 0:
-            F_t *= 10
-        rho = 1e3 * (15.3 + np.linalg.norm(F_t))
+        F_t, U, hi, lo, rho = _random_qp(rng, trial)
         for fn in (cbf_qp(), short):
             F, s, res = (np.asarray(v).ravel() for v in fn(F_t, U, hi, lo, A, b, rho, [0, 0, 7.46]))
             assert res[0] <= 1e-8
@@ -200,6 +205,26 @@ def test_qp_matches_clarabel_on_random_problems(rng):
         assert J <= J_ref * (1 + 1e-9) + 1e-9
         worst = max(worst, float(np.abs(F - F_ref).max()))
     assert worst <= 1e-5
+
+
+def test_qp_skipping_converged_steps_is_the_fixed_iteration_solver_to_the_bit(rng):
+    """cbf_qp (the steps after convergence skipped: Switches) returns what relaxed_qp's
+    QP_ITERATIONS straight-line steps return, bit for bit, on 200 random slab sets (far infeasible
+    ones and ten-times-too-large nominal forces among them); most of them converge early, so the
+    skip is taken (counted: the residual after QP_ITERATIONS - 4 steps is already below TOL)."""
+    from toolkit.laws.cbf import TOL
+    A, b = input_polytope(math.radians(45), 3.7, 15.3)
+    args = _qp_args()
+    fixed = ca.Function("qp_fixed", args, list(relaxed_qp(*args)))
+    early = ca.Function("qp_early", args, [relaxed_qp(*args, iterations=QP_ITERATIONS - 4)[2]])
+    skipped = 0
+    for trial in range(200):
+        F_t, U, hi, lo, rho = _random_qp(rng, trial)
+        x = (F_t, U, hi, lo, A, b, rho, [0, 0, 7.46])
+        for got, want in zip(cbf_qp()(*x), fixed(*x)):
+            assert np.array_equal(np.asarray(got), np.asarray(want)), trial
+        skipped += float(early(*x)) <= TOL
+    assert skipped >= 100
 
 
 # --- the filter -----------------------------------------------------------------------------------

@@ -56,7 +56,9 @@ in a fixed number of Newton steps without a line search, an SOCP's cones would n
 **Solver.** :func:`relaxed_qp`: Mehrotra predictor-corrector, infeasible start, the Newton system
 reduced to 3 x 3 (the slacks eliminated, Cholesky written out), :data:`QP_ITERATIONS` fixed
 steps; a converged iterate is frozen (no step once the residuals are below tolerance: further
-steps would only meet round-off). Over 600 random instances against Clarabel: converged
+steps would only meet round-off). :func:`cbf_qp`, what the filter calls, skips those frozen steps
+(a Switch per step: the same iterates to the bit; about 10 of the 20 steps run on campaign
+samples, and one step's code serves all, where the unrolled 20 filled the instruction cache). Over 600 random instances against Clarabel: converged
 (relative residual <= 1e-8) within 16 steps, the same optimum (|F - F_ref| <= 2e-6 N; that much
 only where rho ~ 4e4 leaves the optimum defined to no better in double precision);
 tests/test_cbf.py re-checks 300 of them with 16 and with 20 steps. No QP is solved on a step where F_nom passes (a CasADi Switch: the compiled
@@ -279,75 +281,98 @@ def _to_boundary(v, dv):
     return ca.mmin(ca.if_else(dv < 0, -v / dv, ca.inf))
 
 
+def _residuals(F, s, w, lam, data):
+    """The residuals of an iterate (F, s, w, lam) of :func:`relaxed_qp`'s problem ``data`` =
+    (F_nom, U, hi, lo, A, b, rho): (r, rF, rs, mu, res), see there."""
+    F_nom, U, hi, lo, A, b, rho = data
+    n = 3 * U.shape[0] + A.shape[0]
+    scale = 1 + ca.norm_inf(F_nom)  # [N]
+    UF = U @ F
+    r = [UF - s + w[0] - hi, -UF - s + w[1] - lo, -s + w[2], A @ F + w[3] - b]
+    pull_rows, pull_input = U.T @ (lam[0] - lam[1]), A.T @ lam[3]
+    rF = F - F_nom + pull_rows + pull_input
+    rs = rho - lam[0] - lam[1] - lam[2]
+    mu = sum(ca.dot(wk, lk) for wk, lk in zip(w, lam)) / n
+    # each residual relative to the size of its terms, so one tolerance fits every scale of
+    # F_nom and of rho; complementarity per row as min(w, l): the newtons a row could still
+    # give (w) or still pull with (l)
+    res = ca.vertcat(ca.mmax(ca.fabs(ca.vertcat(*r))) / scale,
+                     ca.norm_inf(rF) / (scale + ca.norm_inf(pull_rows) + ca.norm_inf(pull_input)),
+                     ca.norm_inf(rs) / rho,
+                     ca.mmax(ca.fmin(ca.vertcat(*w), ca.vertcat(*lam))) / scale)
+    return r, rF, rs, mu, res
+
+
+def _start(F0, data):
+    """The infeasible start (F0, s, w, lam) of :func:`relaxed_qp`: every row with slack >= 1."""
+    _, U, hi, lo, A, b, rho = data
+    nk, nu = U.shape[0], A.shape[0]
+    F = F0
+    UF = U @ F
+    s = ca.fmax(ca.fmax(UF - hi, -UF - lo), 0) + 1
+    w = [hi - UF + s, lo + UF + s, s, ca.fmax(b - A @ F, 1)]
+    lam = [ca.SX.ones(nk) * rho / 3, ca.SX.ones(nk) * rho / 3, ca.SX.ones(nk) * rho / 3, ca.SX.ones(nu)]
+    return F, s, w, lam
+
+
+def _step(F, s, w, lam, residuals, data, done, tau):
+    """One Mehrotra predictor-corrector step from (F, s, w, lam), whose ``residuals`` are
+    :func:`_residuals`'; no step (a = 0) when ``done`` or when round-off spoilt the step."""
+    F_nom, U, hi, lo, A, b, rho = data
+    n = 3 * U.shape[0] + A.shape[0]
+    Ut, At = U.T, A.T
+    r, rF, rs, mu, _ = residuals
+    d = [lk / wk for wk, lk in zip(w, lam)]
+    dsum, ddif = d[0] + d[1] + d[2], d[0] - d[1]
+    # a slab's weight after eliminating its slack, d1 + d2 - (d1 - d2)^2 / dsum, written without
+    # the cancellation (a relaxed row has d1 -> inf and weighs 4 d2 + d3 -> 0: it no longer binds F)
+    slab = (4 * d[0] * d[1] + d[2] * (d[0] + d[1])) / dsum
+    solve = _cholesky3(ca.SX.eye(3) + _gram(U, slab) + _gram(A, d[3]))
+
+    def newton(c):
+        # the Newton step for complementarity targets w_j l_j -> w_j l_j - c_j (slacks eliminated)
+        e = [dk * rk - ck / wk for dk, rk, ck, wk in zip(d, r, c, w)]
+        rhsF = -rF - Ut @ (e[0] - e[1]) - At @ e[3]
+        rhss = -rs + e[0] + e[1] + e[2]
+        dF = solve(rhsF + Ut @ (ddif * rhss / dsum))
+        UdF = U @ dF
+        ds = (rhss + ddif * UdF) / dsum
+        Adv = [UdF - ds, -UdF - ds, -ds, A @ dF]
+        dl = [dk * (ak + rk) - ck / wk for dk, ak, rk, ck, wk in zip(d, Adv, r, c, w)]
+        dw = [-(ck + wk * dlk) / lk for ck, wk, dlk, lk in zip(c, w, dl, lam)]
+        return dF, ds, dw, dl
+
+    W, L = ca.vertcat(*w), ca.vertcat(*lam)
+    _, _, dw, dl = newton([wk * lk for wk, lk in zip(w, lam)])  # predictor (affine scaling)
+    DW, DL = ca.vertcat(*dw), ca.vertcat(*dl)
+    a_aff = ca.fmin(1, ca.fmin(_to_boundary(W, DW), _to_boundary(L, DL)))
+    sigma = (ca.dot(W + a_aff * DW, L + a_aff * DL) / n / mu) ** 3
+    dF, ds, dw, dl = newton([wk * lk + dwk * dlk - sigma * mu for wk, lk, dwk, dlk in zip(w, lam, dw, dl)])
+    a = ca.fmin(1, tau * ca.fmin(_to_boundary(W, ca.vertcat(*dw)), _to_boundary(L, ca.vertcat(*dl))))
+    finite = ca.fabs(ca.sum1(ca.vertcat(dF, ds, *dw, *dl))) < ca.inf  # false for NaN and inf
+    a = ca.if_else(ca.logic_or(done, ca.logic_not(ca.logic_and(finite, a >= 0))), 0, a)  # converged, or a
+    # step round-off has spoilt: stay (the residual output says where it stopped)
+    F, s = F + a * dF, s + a * ds
+    w = [wk + a * dk for wk, dk in zip(w, dw)]
+    lam = [lk + a * dk for lk, dk in zip(lam, dl)]
+    return F, s, w, lam
+
+
 def relaxed_qp(F_nom, U, hi, lo, A, b, rho, F0, iterations: int = QP_ITERATIONS, tau: float = 0.995):
     """The filter's QP (module docstring) by a primal-dual interior point (Mehrotra), in CasADi
     SX. Rows: U F - s + w1 = hi, -U F - s + w2 = lo, -s + w3 = 0, A F + w4 = b, every w >= 0
     with multipliers l >= 0. Returns (F, s, residual): residual = the largest of the primal
     residual and the complementarity max_j min(w_j, l_j) [N] over 1 + |F_nom|_inf, the
-    stationarity in F over the size of its terms and the stationarity in s over rho."""
-    nk, nu = U.shape[0], A.shape[0]
-    n = 3 * nk + nu
-    Ut, At = U.T, A.T
-    scale = 1 + ca.norm_inf(F_nom)  # [N]
-    F = F0
-    UF = U @ F
-    s = ca.fmax(ca.fmax(UF - hi, -UF - lo), 0) + 1  # every row starts with slack >= 1
-    w = [hi - UF + s, lo + UF + s, s, ca.fmax(b - A @ F, 1)]
-    lam = [ca.SX.ones(nk) * rho / 3, ca.SX.ones(nk) * rho / 3, ca.SX.ones(nk) * rho / 3, ca.SX.ones(nu)]
-
-    def residuals(F, s, w, lam):
-        UF = U @ F
-        r = [UF - s + w[0] - hi, -UF - s + w[1] - lo, -s + w[2], A @ F + w[3] - b]
-        pull_rows, pull_input = Ut @ (lam[0] - lam[1]), At @ lam[3]
-        rF = F - F_nom + pull_rows + pull_input
-        rs = rho - lam[0] - lam[1] - lam[2]
-        mu = sum(ca.dot(wk, lk) for wk, lk in zip(w, lam)) / n
-        # each residual relative to the size of its terms, so one tolerance fits every scale of
-        # F_nom and of rho; complementarity per row as min(w, l): the newtons a row could still
-        # give (w) or still pull with (l)
-        res = ca.vertcat(ca.mmax(ca.fabs(ca.vertcat(*r))) / scale,
-                         ca.norm_inf(rF) / (scale + ca.norm_inf(pull_rows) + ca.norm_inf(pull_input)),
-                         ca.norm_inf(rs) / rho,
-                         ca.mmax(ca.fmin(ca.vertcat(*w), ca.vertcat(*lam))) / scale)
-        return r, rF, rs, mu, res
-
+    stationarity in F over the size of its terms and the stationarity in s over rho.
+    ``iterations`` steps, each computed whether or not an earlier one converged (straight-line
+    arithmetic; :func:`cbf_qp` is the same iterates without the steps after convergence)."""
+    data = (F_nom, U, hi, lo, A, b, rho)
+    F, s, w, lam = _start(F0, data)
     for _ in range(iterations):
-        r, rF, rs, mu, res = residuals(F, s, w, lam)
-        done = ca.mmax(res) <= TOL
-        d = [lk / wk for wk, lk in zip(w, lam)]
-        dsum, ddif = d[0] + d[1] + d[2], d[0] - d[1]
-        # a slab's weight after eliminating its slack, d1 + d2 - (d1 - d2)^2 / dsum, written without
-        # the cancellation (a relaxed row has d1 -> inf and weighs 4 d2 + d3 -> 0: it no longer binds F)
-        slab = (4 * d[0] * d[1] + d[2] * (d[0] + d[1])) / dsum
-        solve = _cholesky3(ca.SX.eye(3) + _gram(U, slab) + _gram(A, d[3]))
-
-        def newton(c):
-            # the Newton step for complementarity targets w_j l_j -> w_j l_j - c_j (slacks eliminated)
-            e = [dk * rk - ck / wk for dk, rk, ck, wk in zip(d, r, c, w)]
-            rhsF = -rF - Ut @ (e[0] - e[1]) - At @ e[3]
-            rhss = -rs + e[0] + e[1] + e[2]
-            dF = solve(rhsF + Ut @ (ddif * rhss / dsum))
-            UdF = U @ dF
-            ds = (rhss + ddif * UdF) / dsum
-            Adv = [UdF - ds, -UdF - ds, -ds, A @ dF]
-            dl = [dk * (ak + rk) - ck / wk for dk, ak, rk, ck, wk in zip(d, Adv, r, c, w)]
-            dw = [-(ck + wk * dlk) / lk for ck, wk, dlk, lk in zip(c, w, dl, lam)]
-            return dF, ds, dw, dl
-
-        W, L = ca.vertcat(*w), ca.vertcat(*lam)
-        _, _, dw, dl = newton([wk * lk for wk, lk in zip(w, lam)])  # predictor (affine scaling)
-        DW, DL = ca.vertcat(*dw), ca.vertcat(*dl)
-        a_aff = ca.fmin(1, ca.fmin(_to_boundary(W, DW), _to_boundary(L, DL)))
-        sigma = (ca.dot(W + a_aff * DW, L + a_aff * DL) / n / mu) ** 3
-        dF, ds, dw, dl = newton([wk * lk + dwk * dlk - sigma * mu for wk, lk, dwk, dlk in zip(w, lam, dw, dl)])
-        a = ca.fmin(1, tau * ca.fmin(_to_boundary(W, ca.vertcat(*dw)), _to_boundary(L, ca.vertcat(*dl))))
-        finite = ca.fabs(ca.sum1(ca.vertcat(dF, ds, *dw, *dl))) < ca.inf  # false for NaN and inf
-        a = ca.if_else(ca.logic_or(done, ca.logic_not(ca.logic_and(finite, a >= 0))), 0, a)  # converged, or a
-        # step round-off has spoilt: stay (the residual output says where it stopped)
-        F, s = F + a * dF, s + a * ds
-        w = [wk + a * dk for wk, dk in zip(w, dw)]
-        lam = [lk + a * dk for lk, dk in zip(lam, dl)]
-    return F, s, ca.mmax(residuals(F, s, w, lam)[4])
+        residuals = _residuals(F, s, w, lam, data)
+        done = ca.mmax(residuals[4]) <= TOL
+        F, s, w, lam = _step(F, s, w, lam, residuals, data, done, tau)
+    return F, s, ca.mmax(_residuals(F, s, w, lam, data)[4])
 
 
 def _qp_args():
@@ -359,12 +384,68 @@ QP_IN = ["F_nom", "U", "hi", "lo", "A", "b", "rho", "F0"]
 QP_OUT = ["F", "s", "residual"]
 
 
+def _mx_qp_args():
+    return [ca.MX.sym(name, *a.shape) for name, a in zip(QP_IN, _qp_args())]
+
+
+def _qp_iterate_layout() -> Layout:
+    """The iterate and its residuals as one vector: what :func:`cbf_qp`'s steps pass on."""
+    nk, nu = N_SLABS, N_INPUT
+    sizes = [("F", 3), ("s", nk)] + [(f"w{k}", nk) for k in range(3)] + [("w3", nu)]
+    sizes += [(f"l{k}", nk) for k in range(3)] + [("l3", nu)]
+    sizes += [(f"r{k}", nk) for k in range(3)] + [("r3", nu), ("rF", 3), ("rs", nk), ("mu", 1), ("res", 4)]
+    return Layout("qp_iterate", sizes)
+
+
 @lru_cache(maxsize=1)
 def cbf_qp() -> ca.Function:
-    """``cbf_qp(F_nom, U, hi, lo, A, b, rho, F0) -> (F, s, residual)``: :func:`relaxed_qp` as a Function."""
-    args = _qp_args()
-    F, s, res = relaxed_qp(*args)
-    return ca.Function("cbf_qp", args, ca.cse([F, s, res]), QP_IN, QP_OUT)
+    """``cbf_qp(F_nom, U, hi, lo, A, b, rho, F0) -> (F, s, residual)``: :func:`relaxed_qp`, with
+    the steps after convergence skipped (an MX Function: QP_ITERATIONS Switches between one step
+    and keeping the iterate, on "converged").
+
+    The iterates are :func:`relaxed_qp`'s: a converged iterate gets a = 0 there, i.e. it stays
+    (F + 0 dF is F for every finite dF; its residuals, recomputed from the same numbers, stay
+    below TOL), so skipping those steps gives the same F, s and residual, bit for bit
+    (tests/test_cbf.py checks it); a compiled loop then pays about half the steps (campaign
+    samples converge in 8 to 18, mean 10: see docs/compiled.md)."""
+    X = _qp_iterate_layout()
+    sx, x = _qp_args(), ca.SX.sym("x", X.size)
+    data = tuple(sx[:7])
+
+    def pack(F, s, w, lam, residuals):
+        r, rF, rs, mu, res = residuals
+        return ca.vertcat(F, s, *w, *lam, *r, rF, rs, mu, res)
+
+    def unpack(v):
+        w = [v[X[f"w{k}"]] for k in range(4)]
+        lam = [v[X[f"l{k}"]] for k in range(4)]
+        residuals = ([v[X[f"r{k}"]] for k in range(4)], v[X.rF], v[X.rs], v[X.mu], v[X.res])
+        return v[X.F], v[X.s], w, lam, residuals
+
+    def converged(v):
+        return ca.mmax(v[X.res]) <= TOL
+
+    # the first step inside the start: relaxed_qp builds it on the start's expressions, and SX's
+    # construction-time rewrites there (e.g. (w l) / w -> l with w, l known) are not all exact;
+    # from the second step on, the iterate's expressions allow none, so a step on a symbolic
+    # iterate computes what relaxed_qp computes (tests/test_cbf.py: bit-equal on random instances)
+    F, s, w, lam = _start(sx[7], data)
+    residuals = _residuals(F, s, w, lam, data)
+    F, s, w, lam = _step(F, s, w, lam, residuals, data, ca.mmax(residuals[4]) <= TOL, 0.995)
+    x0 = pack(F, s, w, lam, _residuals(F, s, w, lam, data))
+    start = ca.Function("cbf_qp_start", sx, ca.cse([x0, converged(x0)]), QP_IN, ["x", "done"])
+    F, s, w, lam, residuals = unpack(x)
+    # taken only when not converged: done = 0 leaves relaxed_qp's step as it is
+    F, s, w, lam = _step(F, s, w, lam, residuals, data, ca.SX(0), 0.995)
+    x1 = pack(F, s, w, lam, _residuals(F, s, w, lam, data))
+    step = ca.Function("cbf_qp_step", [x] + sx[:7], ca.cse([x1, converged(x1)]), ["x"] + QP_IN[:7], ["x_next", "done"])
+    stay = ca.Function("cbf_qp_stay", [x] + sx[:7], [x, ca.SX(1)], ["x"] + QP_IN[:7], ["x_next", "done"])
+    advance = ca.Function.if_else("cbf_qp_advance", stay, step)  # (done, x, data) -> (x, done)
+    mx = _mx_qp_args()
+    xk, done = start(*mx)
+    for _ in range(QP_ITERATIONS - 1):
+        xk, done = advance(done, xk, *mx[:7])
+    return ca.Function("cbf_qp", mx, [xk[X.F], xk[X.s], ca.mmax(xk[X.res])], QP_IN, QP_OUT)
 
 
 def _branches() -> tuple[ca.Function, ca.Function]:
@@ -373,9 +454,12 @@ def _branches() -> tuple[ca.Function, ca.Function]:
     (the design-model CVODES), so the norm is one whose derivative exists at 0."""
     args = _qp_args()
     passthrough = ca.Function("cbf_pass", args, [args[0], ca.SX.zeros(3)], QP_IN, ["F", "signals"])
-    F, s, res = cbf_qp()(*args)
-    change = ca.sqrt(ca.sumsqr(F - args[0]) + 1e-300)
-    solve = ca.Function("cbf_solve", args, [F, ca.vertcat(ca.mmax(s), change, res)], QP_IN, ["F", "signals"])
+    F_nom, F, s, res = ca.SX.sym("F_nom", 3), ca.SX.sym("F", 3), ca.SX.sym("s", N_SLABS), ca.SX.sym("residual")
+    change = ca.sqrt(ca.sumsqr(F - F_nom) + 1e-300)
+    signals = ca.Function("cbf_signals", [F_nom, F, s, res], [ca.vertcat(ca.mmax(s), change, res)])
+    mx = _mx_qp_args()
+    F, s, res = cbf_qp()(*mx)
+    solve = ca.Function("cbf_solve", mx, [F, signals(mx[0], F, s, res)], QP_IN, ["F", "signals"])
     return passthrough, solve
 
 
