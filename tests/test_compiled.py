@@ -509,3 +509,40 @@ def test_stop_scan_finds_first_stops_stop_chunk_by_chunk(where):
         got = scan.final(out, n)
         assert got == ref, (where, row)
         assert (ref.kind == "finished") == (where in ("domain candidate", "none"))
+
+
+def test_chunks_hand_each_period_the_last_ones_state(system):
+    """The compiled chunk (a C loop over ``period``, each period's outputs written in place) and
+    the VM's (``period.mapaccum``) give, bit for bit, what the same engine's ``period`` gives
+    called once per control period: 3 chunks of 7 periods and a tail of 4, a pulse in some
+    periods (the flag switches branch inside a chunk and across its boundary), a law with a
+    state and monitors; the two engines agree to 1e-12 (the VM's last bits are its own)."""
+    sc = load_scenario("case2", ["duration_s=0.2"])
+    ctl = make_controller("pid", sc)  # its integrals change every period
+    twin = build_twin_plant(system.model, 1e-3, runtime_params=True)
+    y, ydot, pp = ca.SX.sym("y", 22), ca.SX.sym("y_dot", 22), ca.SX.sym("plant_p", RUNTIME_PLANT.size)
+    z, p = ca.SX.sym("z", ctl.z0.size), ca.SX.sym("p", ctl.p.size)
+    monitors = [ca.Function("tension", [y, ydot, z, p, pp], [twin.tension(y, pp)]),
+                ca.Function("raw", [y, ydot, z, p], [ca.vertcat(ydot, z)])]
+    loop = CompiledLoop(system, ctl.law, ctl.z0.size, sc.rates, monitors=monitors, chunk_periods=7)
+    assert loop.engine == "compiled" and loop.n_mon > 0 and loop.nz > 0
+    P, n = loop.P, 3 * 7 + 4
+    c = loop.constants(ctl.p, sc.plant, sc.inner.vector(), sc.task.yaw, ctl.dt, ctl.z_lower, ctl.z_upper)
+    D = np.zeros((P * n, 6))
+    D[P * 5 + 2:P * 9, 3] = 0.4  # periods 5..8: across the first chunk's end
+    D[P * 22:P * 23, 0] = -0.3  # a tail period
+    flags = np.any(D.reshape(n, -1) != 0, axis=1).astype(float)
+    y0 = sc.initial_state(loop.layout, sc.plant)
+    engines = {"compiled": loop.callers(), "vm": (compiled.loop._BufferCaller(loop.chunk), compiled.loop._BufferCaller(loop.period))}
+    keys = ("Y", "O", "U", "S", "K", "F", "Z", "M", "dom")
+    chunked = {engine: loop.evaluate(y0, ctl.z0, c, D, flags, n, callers) for engine, callers in engines.items()}
+    loop.chunk_periods = n + 1  # evaluate's chunk count is n // chunk_periods: every period alone now
+    try:
+        single = {engine: loop.evaluate(y0, ctl.z0, c, D, flags, n, callers) for engine, callers in engines.items()}
+    finally:
+        loop.chunk_periods = 7
+    for engine in engines:
+        for key in keys:
+            np.testing.assert_array_equal(chunked[engine][key], single[engine][key], err_msg=f"{engine} {key}")
+    for key in keys:
+        assert _diff(chunked["compiled"][key], chunked["vm"][key]) <= 1e-12, key

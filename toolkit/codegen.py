@@ -143,11 +143,13 @@ class Artifact:
 
 
 def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Path | None = None,
-                      compiler: str | None = None, jacobians: Sequence[int] = (), reverses: Sequence[int] = ()) -> Artifact:
+                      compiler: str | None = None, jacobians: Sequence[int] = (), reverses: Sequence[int] = (),
+                      extra_c: str = "") -> Artifact:
     """C for ``functions`` (exported by name) compiled into one shared library, cached by key;
     ``jacobians``: indices of functions whose ``jacobian()`` (named ``jac_<name>``) is exported too;
     ``reverses``: indices of functions whose ``reverse(1)`` (a vector-Jacobian product, named
-    ``adj1_<name>``) is exported too.
+    ``adj1_<name>``) is exported too; ``extra_c``: C source appended to the generated file (it may
+    call the exported Functions; part of the key).
 
     On a compiler problem the returned artifact has ``path`` None and the ``reason``; the warning
     line says so once."""
@@ -164,6 +166,8 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
         h.update(f"jacobians {sorted(jacobians)}".encode())
     if reverses:
         h.update(f"reverses {sorted(reverses)}".encode())
+    if extra_c:
+        h.update(b"extra_c\0" + extra_c.encode())
     key = h.hexdigest()[:24]
     prefix = f"{stem}_{key}"
 
@@ -194,6 +198,9 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
         for fn in _with_derivatives(functions, jacobians, reverses):
             cg.add(fn)
         cg.generate(tmp + os.sep)
+        if extra_c:
+            with open(Path(tmp) / c_file, "a") as f:
+                f.write("\n" + extra_c)
         partial = Path(tmp) / "out.so"
         try:
             res = _run_with_progress([*cmd, *CFLAGS, str(Path(tmp) / c_file), "-o", str(partial), "-lm"],

@@ -1,5 +1,6 @@
-"""The compiled closed loop: one control period as one CasADi Function, run over the horizon by
-``mapaccum`` and compiled to C (or, as a fallback, run on CasADi's virtual machine).
+"""The compiled closed loop: one control period as one CasADi Function, compiled to C and run over
+the horizon in chunks by a C loop over it (or, as a fallback, by ``mapaccum`` on CasADi's virtual
+machine).
 
 One control period (the position loop's period, ``P`` plant steps: 5 of 1 ms at the defaults)
 does exactly what :func:`toolkit.simulate.simulate` does in that time:
@@ -105,9 +106,15 @@ class CompiledLoop:
       state, observation, rotor command and inner-loop signals at each sub-step (ny x P, ...), K
       the cable tension and payload position and velocity (7 x P), F the force command, M the
       monitors, dom the law's domain margins;
-    * ``chunk(y, z, c, D, flags, R) -> (y_end, z_end, Y, O, U, S, K, F, Z, M, dom)``:
-      :data:`CHUNK_PERIODS` periods (``period.mapaccum``, the loop in C; Z is z after each
-      period's update); :meth:`evaluate` chains chunks, then single periods, over the horizon;
+    * ``chunk(y, z, flags, C, D, R) -> (Y_end, Z, Y, O, U, S, K, F, M, dom)``:
+      :data:`CHUNK_PERIODS` periods: C is c once per period (C.size x K), Y_end and Z the state
+      and z after each period's update (ny x K, nz x K); :meth:`evaluate` chains chunks, then
+      single periods, over the horizon. Compiled, it is a C loop over ``period`` (:meth:`_chunk_c`)
+      that hands each period its slices of the result arrays, and the next period its state
+      there; on the VM, ``period.mapaccum`` (the same periods, the same numbers). CasADi's
+      mapaccum copied every period's outputs once per level of its nesting, and the Function
+      around it once more: a quarter of a chunk's time, with a work array larger than the L2
+      cache;
     """
 
     def __init__(self, system, law: ca.Function, nz: int, rates, *, domain_margin: ca.Function | None = None,
@@ -146,12 +153,14 @@ class CompiledLoop:
         period = {flag: self._period(twin, system.inner_loop, law, domain_margin, disturbed=flag) for flag in (False, True)}
         self.period = ca.Function.conditional("period", [period[False]], period[True])
         self.period_free = period[False]  # the disturbance-free period (differentiable MX; used by toolkit.design)
-        acc = self.period.mapaccum("chunk_acc", self.chunk_periods, [1, 2], [0, 1])
-        self.chunk = self._chunk(acc)
+        # the VM's chunk (compiled: the C loop of _chunk_c); one level of nesting (base K)
+        self.chunk = self._accumulated(self.period).mapaccum("chunk", self.chunk_periods, [0, 1], [0, 1],
+                                                             {"base": self.chunk_periods})
         self.build_s = time.perf_counter() - t0
         self.artifact: Artifact | None = None
         if compile:
-            art = compile_functions([self.chunk, self.period], f"loop_{law.name()}" + ("_drag" if self.drag else ""), cache)
+            art = compile_functions([self.period], f"loop_{law.name()}" + ("_drag" if self.drag else ""), cache,
+                                    extra_c=self._chunk_c())
             self.artifact = art if art.compiled else None
         if self.artifact is not None:
             self._lib = _NativeLibrary(self.artifact.path, self.artifact.prefix)
@@ -231,15 +240,53 @@ class CompiledLoop:
             return ca.DM.zeros(REFERENCE.size) if isinstance(c, (ca.MX, ca.SX)) else np.zeros(REFERENCE.size)
         return c[self.C.p_ctl][self.reference]
 
-    def _chunk(self, acc: ca.Function) -> ca.Function:
-        K, P, C = self.chunk_periods, self.P, self.C
-        y, z, c = ca.MX.sym("y", self.ny), ca.MX.sym("z", self.nz), ca.MX.sym("c", C.size)
-        D, flags, R = ca.MX.sym("D", self.nd, P * K), ca.MX.sym("flags", 1, K), ca.MX.sym("R", REFERENCE.size, K)
-        out = acc(flags, y, z, ca.repmat(c, 1, K), D, R)
-        y_end = out[0][:, -1]
-        z_end = out[1][:, -1] if self.nz else z
-        return ca.Function("chunk", [y, z, c, D, flags, R], [y_end, z_end, *out[2:8], out[1], *out[8:]],
-                           ["y", "z", "c", "D", "flags", "R"], ["y_end", "z_end", "Y", "O", "U", "S", "K", "F", "Z", "M", "dom"])
+    def _chunk_c(self) -> str:
+        """C source of ``chunk`` (the class docstring) over the generated ``period``, with CasADi's
+        calling convention (``chunk``, ``chunk_work``, ``chunk_checkout``, ``chunk_release``).
+        Period k reads flags[k], C's, D's and R's k-th columns and the state that period k - 1
+        wrote into Y_end and Z (k = 0: the inputs y, z), and writes its outputs straight into
+        the k-th slices of the results: nothing is copied beyond what ``period`` does."""
+        P, ny, nz = self.P, self.ny, self.nz
+        arg_step = [1, self.C.size, self.nd * P, REFERENCE.size]  # flags, C, D, R per period
+        res_step = [ny, nz, ny * P, OBS.size * P, N_ROTORS * P, INNER_OUT.size * P, 7 * P, 3, self.n_mon, self.n_dom]
+        res_lines = "\n".join(f"    res1[{i}] = res[{i}] ? res[{i}] + k * {n} : 0;" for i, n in enumerate(res_step))
+        return f"""
+/* chunk: {self.chunk_periods} periods of period() (toolkit.compiled.loop.CompiledLoop._chunk_c) */
+CASADI_SYMBOL_EXPORT int chunk(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
+  const casadi_real** arg1 = arg + 6;
+  casadi_real** res1 = res + 10;
+  casadi_int k;
+  for (k = 0; k < {self.chunk_periods}; ++k) {{
+    arg1[0] = arg[2] + k * {arg_step[0]};
+    arg1[1] = k ? res[0] + (k - 1) * {ny} : arg[0];
+    arg1[2] = k ? res[1] + (k - 1) * {nz} : arg[1];
+    arg1[3] = arg[3] + k * {arg_step[1]};
+    arg1[4] = arg[4] + k * {arg_step[2]};
+    arg1[5] = arg[5] + k * {arg_step[3]};
+{res_lines}
+    if (period(arg1, res1, iw, w, 0)) return 1;
+  }}
+  return 0;
+}}
+
+CASADI_SYMBOL_EXPORT int chunk_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w) {{
+  casadi_int a = 0, r = 0;
+  if (period_work(&a, &r, sz_iw, sz_w)) return 1;
+  if (sz_arg) *sz_arg = 6 + a;  /* chunk's six arguments, then period's (and its scratch) */
+  if (sz_res) *sz_res = 10 + r;
+  return 0;
+}}
+
+CASADI_SYMBOL_EXPORT int chunk_checkout(void) {{ return 0; }}
+
+CASADI_SYMBOL_EXPORT void chunk_release(int mem) {{ (void) mem; }}
+"""
+
+    def _accumulated(self, period: ca.Function) -> ca.Function:
+        """``period`` with the accumulated inputs first: (y, z, flag, c, d, r)."""
+        flag, y, z, c, d, r = period.mx_in()
+        return ca.Function("period_acc", [y, z, flag, c, d, r], period(flag, y, z, c, d, r),
+                           ["y", "z", "flag", "c", "d", "r"], period.name_out())
 
     # -- evaluation ---------------------------------------------------------------------------
     def constants(self, p_ctl, plant_params: PlantParams, gains, psi_d: float, dt_c: float, z_lower, z_upper) -> np.ndarray:
@@ -305,33 +352,39 @@ class CompiledLoop:
         R = np.ascontiguousarray(R, dtype=float).reshape(n_periods, REFERENCE.size)
         chunk, period = callers or self.callers()
         q, r = divmod(n_periods, K)
-        # chunk: (y, z, c, D, flags, R) -> (y_end, z_end, Y, O, U, S, K, F, Z, M, dom); the state
-        # alternates between the two rows of ys (zs): a chunk reads one and writes the other
-        ys, zs = np.empty((2, self.ny)), np.empty((2, self.nz))
-        ys[0], zs[0] = y, z
-        chunk.bind_arg(2, c)
+        # chunk: (y, z, flags, C, D, R) -> (Y_end, Z, Y, O, U, S, K, F, M, dom). Y_end goes to
+        # one half of ys, alternately: a chunk reads its y from the other half's last row (y0
+        # starts in the last row); z after each period goes straight into out["Z"], and a chunk
+        # reads its z from the row before its first
+        ys = np.empty((2 * K, self.ny))
+        ys[-1] = y
+        chunk.bind_arg(3, np.tile(c, (K, 1)))  # c for each period (mapaccum has no broadcast)
+        if q:
+            chunk.bind_arg(1, z)
         for j in range(q):
             k0 = j * K
             if deadline is not None and time.perf_counter() > deadline:
                 raise RunTimeout(f"wall-time deadline passed at simulated t = {k0 * P * self.dt:.3f} s")
             interrupt.check()
             cur = j % 2
-            chunk.bind_arg_rows(0, ys, cur, cur + 1)
-            chunk.bind_arg_rows(1, zs, cur, cur + 1)
-            chunk.bind_arg_rows(3, D, k0 * P, (k0 + K) * P)
-            chunk.bind_arg_rows(4, flags, k0, k0 + K)
+            chunk.bind_arg_rows(0, ys, (2 - cur) * K - 1, (2 - cur) * K)
+            if j:
+                chunk.bind_arg_rows(1, out["Z"], k0 - 1, k0)
+            chunk.bind_arg_rows(2, flags, k0, k0 + K)
+            chunk.bind_arg_rows(4, D, k0 * P, (k0 + K) * P)
             chunk.bind_arg_rows(5, R, k0, k0 + K)
+            chunk.bind_res_rows(0, ys, cur * K, (cur + 1) * K)
+            chunk.bind_res_rows(1, out["Z"], k0, k0 + K)
             for i, k in enumerate(("Y", "O", "U", "S", "K"), start=2):
                 chunk.bind_res_rows(i, out[k], k0 * P, (k0 + K) * P)
-            for i, k in enumerate(("F", "Z", "M", "dom"), start=7):
+            for i, k in enumerate(("F", "M", "dom"), start=7):
                 chunk.bind_res_rows(i, out[k], k0, k0 + K)
-            chunk.bind_res_rows(0, ys, 1 - cur, 2 - cur)
-            chunk.bind_res_rows(1, zs, 1 - cur, 2 - cur)
             chunk()
             if stopped is not None and stopped(out, (k0 + K) * P):
                 out["rows"] = (k0 + K) * P
                 return out
-        y, z = ys[q % 2].copy(), zs[q % 2].copy()
+        if q:  # the last chunk (cur = (q - 1) % 2) wrote ys' rows cur K .. (cur + 1) K - 1
+            y, z = ys[((q - 1) % 2 + 1) * K - 1].copy(), out["Z"][q * K - 1].copy()
         y_next = np.empty_like(y)
         # period: (flag, y, z, c, d, r) -> (y_end, z_end, Y, O, U, S, K, F, M, dom)
         period.bind_arg(3, c)
