@@ -108,7 +108,12 @@ class StopScan:
     :func:`first_stop` itself starts from); without a candidate ``clean`` moves up to the chunk's
     last rows; a candidate is settled by :func:`first_stop` from its control period on (``row0``):
     since nothing before that row stops the run, the first stop found there is the run's.
-    :meth:`final` is :func:`first_stop` from ``clean`` to the record's end, in absolute rows."""
+    :meth:`final` is :func:`first_stop` from ``clean`` to the record's end, in absolute rows.
+
+    ``in_loop``: the loop's ``quiet`` output (:meth:`toolkit.compiled.loop.CompiledLoop._quiet`)
+    was computed with :attr:`bounds` (``loop.constants(..., stop_bounds=scan.bounds)``); then
+    the pre-test reads one flag per period instead of passing over the rows (a flag of 1 implies
+    every test of the row pass below; a 0 only sends the rows to the candidate search, as before)."""
 
     def __init__(self, controller, scenario: Scenario, min_len: float, P: int, dt: float):
         self.controller, self.scenario, self.min_len, self.P, self.dt = controller, scenario, min_len, P, dt
@@ -117,16 +122,19 @@ class StopScan:
         # observations rules out every stop rule at once (a moving reference: the detailed test)
         self.bounds = None if scenario.reference.moving else self.rules.bounds()
         self.clean = 0
+        self.in_loop = False
 
     def _quiet(self, out: dict, r0: int, r1: int) -> bool:
         """Whether no row in [r0, r1) can stop the run, in a few passes (False: look closer)."""
         if self.bounds is None:
             return False
+        k0, k1 = r0 // self.P, -(-r1 // self.P)
+        if self.in_loop:
+            return bool(out["quiet"][k0:k1].all())
         lo, hi = self.bounds
         O = out["O"][r0:r1]
         if not ((O >= lo) & (O <= hi)).all():  # NaN fails both comparisons
             return False
-        k0, k1 = r0 // self.P, -(-r1 // self.P)
         with np.errstate(invalid="ignore", over="ignore"):
             dom = out["dom"][k0:k1]
             # a row sum that is not finite makes the total not finite (inf, or inf - inf = NaN)

@@ -155,13 +155,15 @@ def run_sample_rows(loop: CompiledLoop, scenario: Scenario, controller: CasadiLa
     about once (:class:`toolkit.compiled.replay.StopScan`; the same stop as :func:`run_sample`'s).
     ``R``: :func:`reference_table` of ``scenario`` on the loop's horizon when the caller holds it
     (None: built here). The campaign's summary path reads its summaries from these arrays."""
+    scan = StopScan(controller, scenario, params.cable_min_length, loop.P, loop.dt)
+    # the stop rules' bounds go into the loop, whose quiet flag per period replaces the scan's pass over the rows
     c = loop.constants(controller.p, params, scenario.inner.vector(), scenario.task.yaw, controller.dt,
-                       controller.z_lower, controller.z_upper)
+                       controller.z_lower, controller.z_upper, stop_bounds=scan.bounds)
+    scan.in_loop = scan.bounds is not None
     n_steps, N = horizon_of(scenario, loop.P, loop.dt)
     D, flags = disturbance_table(scenario, N, loop.P, loop.dt)
     if R is None:
         R = reference_table(scenario, N, loop.P, loop.dt)
-    scan = StopScan(controller, scenario, params.cable_min_length, loop.P, loop.dt)
     out = loop.evaluate(np.asarray(y0, float), controller.z0, c, D, flags, N, callers, deadline, R,
                         lambda out, rows: scan.chunk(out, min(rows, n_steps + 1)))
     return out, scan.final(out, min(out["rows"], n_steps + 1))
