@@ -548,57 +548,78 @@ def test_chunks_hand_each_period_the_last_ones_state(system):
         assert _diff(chunked["compiled"][key], chunked["vm"][key]) <= 1e-12, key
 
 
+def _quiet_expected(out: dict, lo, hi, P: int) -> np.ndarray:
+    """The compiled chunk's quiet flag of each period the run computed, from its rows in NumPy;
+    the last computed period's only from its rows (its y_end is no row of Y)."""
+    k = out["rows"] // P
+    O = out["O"][:k * P].reshape(k, P, -1)
+    with np.errstate(invalid="ignore"):
+        ok = ((O >= lo) & (O <= hi)).all(axis=(1, 2)) & (out["dom"][:k] > 1e-12).all(axis=1) & (np.abs(out["F"][:k]) <= 1e300).all(axis=1)
+        nxt = np.abs(out["Y"][1:k * P]) <= 1e300  # the states after each sub-step
+        ok[:-1] &= nxt[:(k - 1) * P].reshape(k - 1, P, -1).all(axis=(1, 2))
+        ok[-1] &= nxt[(k - 1) * P:].all()
+    return ok
+
+
+def _check_quiet(out: dict, lo, hi, P: int) -> int:
+    """Assert the compiled flags are the NumPy ones; the number of periods flagged 0."""
+    quiet, expect = out["quiet"][:out["rows"] // P] == 1, _quiet_expected(out, lo, hi, P)
+    np.testing.assert_array_equal(quiet[:-1], expect[:-1])
+    assert not quiet[-1] or expect[-1]  # the last period's flag holds its y_end too
+    return int((~quiet).sum())
+
+
 def test_the_loops_quiet_flag_is_the_stop_scans_pretest_on_seeded_campaign_samples(monkeypatch):
-    """The per-period ``quiet`` output of the compiled loop (the summary path's stop pre-test, in
-    C) on seeded Case 2 samples of ``proposed`` (some leave the box and stop early): equal, period
-    by period, to the pre-test StopScan ran over the rows in NumPy (every observation inside
-    StopRules.bounds, every domain margin above 1e-12, a finite force and finite next states);
-    and each run's stop is first_stop's over every row it computed."""
+    """The compiled chunk's per-period ``quiet`` flag (the summary path's stop pre-test, in C) is
+    the pre-test StopScan ran over the rows in NumPy (every observation inside StopRules.bounds,
+    every domain margin above 1e-12, a finite force and finite next states): on seeded Case 2
+    samples of ``proposed`` (some leave the box and stop early; each run's stop is first_stop's
+    over every row it computed), on one of them again with bounds at each column's quartiles
+    (every column's lower and upper test decides some periods), and on a law whose force turns
+    NaN (the finite tests)."""
+    from toolkit.compiled import run_sample_rows
     from toolkit.simulation.stops import StopRules
     from verification import campaign
 
     seen = []
     real = campaign.run_sample_rows
 
-    def spy(loop, scenario, controller, params, *args, **kwargs):
-        out, stop = real(loop, scenario, controller, params, *args, **kwargs)
-        seen.append((loop, scenario, controller, params, out, stop))
+    def spy(loop, scenario, controller, params, y0, *args, **kwargs):
+        out, stop = real(loop, scenario, controller, params, y0, *args, **kwargs)
+        seen.append((loop, scenario, controller, params, y0, out, stop))
         return out, stop
 
     monkeypatch.setattr(campaign, "run_sample_rows", spy)
     campaign.run_serial(campaign.CampaignSpec(case="case2", controller="proposed", plant="multibody", seed=0, samples=16))
     assert len(seen) == 16
     early, unquiet = 0, 0
-    for loop, sc, ctl, params, out, stop in seen:
-        P, n_rows = loop.P, out["rows"]
-        k = n_rows // P  # periods computed
-        lo, hi = StopRules(sc.task.set_point, sc.limits, params.cable_min_length).bounds()
-        O = out["O"][:k * P].reshape(k, P, -1)
-        with np.errstate(invalid="ignore"):
-            expect = (((O >= lo) & (O <= hi)).all(axis=(1, 2)) & (out["dom"][:k] > 1e-12).all(axis=1)
-                      & (np.abs(out["F"][:k]) <= 1e300).all(axis=1))
-            nxt = np.abs(out["Y"][1:k * P]) <= 1e300  # the states after each sub-step (the last period's y_end is not a row)
-            expect[:-1] &= nxt[:(k - 1) * P].reshape(k - 1, P, -1).all(axis=(1, 2))
-        quiet = out["quiet"][:k] == 1
-        np.testing.assert_array_equal(quiet[:-1], expect[:-1])
-        assert not quiet[-1] or expect[-1]  # the last period's flag also holds its y_end
-        unquiet += int((~quiet).sum())
-        n = min(n_rows, int(round(sc.duration_s / loop.dt)) + 1)
-        ref = first_stop(out["O"], out["Y"], out["F"], out["dom"], ctl, sc, params.cable_min_length, n, P, loop.dt)
-        assert stop == ref
-        early += n_rows < P * out["F"].shape[0]
+    for loop, sc, ctl, params, _, out, stop in seen:
+        P = loop.P
+        unquiet += _check_quiet(out, *StopRules(sc.task.set_point, sc.limits, params.cable_min_length).bounds(), P)
+        n = min(out["rows"], int(round(sc.duration_s / loop.dt)) + 1)
+        assert stop == first_stop(out["O"], out["Y"], out["F"], out["dom"], ctl, sc, params.cable_min_length, n, P, loop.dt)
+        early += out["rows"] < P * out["F"].shape[0]
     assert early >= 2 and unquiet >= 2  # runs stopped at a chunk, and the flag said so there
-    # each test of the flag on its own (the campaign samples above stop by the barrier's domain)
-    loop, sc, ctl, params, _, _ = seen[0]
-    lo, hi = StopRules(sc.task.set_point, sc.limits, params.cable_min_length).bounds()
-    quiet_fn, P = loop._quiet(), loop.P
-    rng = np.random.default_rng(5)
-    O = np.clip(rng.normal(size=(OBS.size, P)) * 0.01 + (np.maximum(lo, -1) + np.minimum(hi, 1))[:, None] / 2, lo[:, None], hi[:, None])
-    good = (O, np.zeros((loop.ny, P)), np.array([0.0, 0.0, 9.0]), np.ones(loop.n_dom), lo, hi)
-    assert float(quiet_fn(*good)) == 1.0
-    for arg, index, value in ((0, (OBS.R_b.start, 2), hi[OBS.R_b.start] + 1e-6), (0, (OBS.L, 0), lo[OBS.L] - 1e-6),
-                              (0, (OBS.alpha, 4), np.nan), (1, (3, 1), np.nan), (1, (0, 4), np.inf), (1, (5, 0), 2e300),
-                              (2, (1,), -np.inf), (3, (0,), 1e-12)):
-        bad = [np.array(a, dtype=float) for a in good]
-        bad[arg][index] = value
-        assert float(quiet_fn(*bad)) == 0.0, (arg, index, value)
+
+    loop, sc, ctl, params, y0, out, _ = next(s for s in seen if s[5]["rows"] == s[0].P * s[5]["F"].shape[0])
+    P, n_periods = loop.P, 2 * loop.chunk_periods
+    D, flags = disturbance_table(sc, n_periods, P, loop.dt)
+    R = compiled.reference_table(sc, n_periods, P, loop.dt)
+    wide = np.full(OBS.size, np.inf)
+    for i in range(OBS.size):
+        for side, q in ((0, 0.25), (1, 0.75)):  # one column's lower, then upper bound at a quartile of its values
+            bounds = [-wide, wide.copy()]
+            bounds[side] = bounds[side].copy()
+            bounds[side][i] = np.quantile(out["O"][:P * n_periods, i], q)
+            c = loop.constants(ctl.p, params, sc.inner.vector(), sc.task.yaw, ctl.dt, ctl.z_lower, ctl.z_upper, stop_bounds=bounds)
+            got = loop.evaluate(y0, ctl.z0, c, D, flags, n_periods, R=R)
+            got["rows"] = P * n_periods
+            flagged = _check_quiet(got, *bounds, P)
+            assert flagged > 0 or np.ptp(out["O"][:P * n_periods, i]) == 0, (i, side)
+
+    sc = load_scenario("case1", ["duration_s=4"])
+    nan_ctl = _nan_law_controller(sc, system_for(sc))
+    nan_loop = compiled.get_loop(system_for(sc), nan_ctl, sc.rates)
+    out, stop = run_sample_rows(nan_loop, sc, nan_ctl, sc.plant, sc.initial_state(nan_loop.layout, sc.plant))
+    assert "non-finite force command" in stop.reason and not np.isfinite(out["F"][:out["rows"] // nan_loop.P]).all()
+    assert _check_quiet(out, *StopRules(sc.task.set_point, sc.limits, sc.plant.cable_min_length).bounds(), nan_loop.P) >= 1

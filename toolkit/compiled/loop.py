@@ -102,11 +102,10 @@ class CompiledLoop:
     per sub-step), ``r`` (the period's reference, :data:`REFERENCE`; it replaces p_ctl's
     ``reference`` slot, and the monitors see p with it), ``flag`` (1 if the period has a disturbance)):
 
-    * ``period(flag, y, z, c, d, r) -> (y_end, z_end, Y, O, U, S, K, F, M, dom, quiet)``: Y, O, U,
-      S the state, observation, rotor command and inner-loop signals at each sub-step (ny x P,
-      ...), K the cable tension and payload position and velocity (7 x P), F the force command, M
-      the monitors, dom the law's domain margins, quiet 1 when no stop rule can fire in the
-      period (:meth:`_quiet`, with c's stop bounds);
+    * ``period(flag, y, z, c, d, r) -> (y_end, z_end, Y, O, U, S, K, F, M, dom)``: Y, O, U, S the
+      state, observation, rotor command and inner-loop signals at each sub-step (ny x P, ...), K
+      the cable tension and payload position and velocity (7 x P), F the force command, M the
+      monitors, dom the law's domain margins;
     * ``chunk(y, z, flags, C, D, R) -> (Y_end, Z, Y, O, U, S, K, F, M, dom, quiet)``:
       :data:`CHUNK_PERIODS` periods: C is c once per period (C.size x K), Y_end and Z the state
       and z after each period's update (ny x K, nz x K); :meth:`evaluate` chains chunks, then
@@ -154,7 +153,8 @@ class CompiledLoop:
         period = {flag: self._period(twin, system.inner_loop, law, domain_margin, disturbed=flag) for flag in (False, True)}
         self.period = ca.Function.conditional("period", [period[False]], period[True])
         self.period_free = period[False]  # the disturbance-free period (differentiable MX; used by toolkit.design)
-        # the VM's chunk (compiled: the C loop of _chunk_c); one level of nesting (base K)
+        # the VM's chunk (compiled: the C loop of _chunk_c, which adds the quiet flags); one level
+        # of nesting (base K)
         self.chunk = self._accumulated(self.period).mapaccum("chunk", self.chunk_periods, [0, 1], [0, 1],
                                                              {"base": self.chunk_periods})
         self.build_s = time.perf_counter() - t0
@@ -219,30 +219,13 @@ class CompiledLoop:
                 mons.append(fn(*args))
         M = ca.vertcat(*mons) if mons else ca.MX(0, 1)
         dom = domain_margin(obs0, p_ctl) if domain_margin is not None else ca.MX(0, 1)
-        quiet = self._quiet()(ca.horzcat(*O), ca.horzcat(*Y[1:], yk), F, dom, c[C.stop_lo], c[C.stop_hi])
         return ca.Function(
             f"period_{'disturbed' if disturbed else 'free'}", [y, z, c, d, r],
             # dense outputs: the buffers are dense arrays (a structural zero would shift the values)
             [ca.densify(e) for e in (yk, z_next, ca.horzcat(*Y), ca.horzcat(*O), ca.horzcat(*U), ca.horzcat(*S),
-                                     ca.horzcat(*Kin), F, M, dom, quiet)],
-            ["y", "z", "c", "d", "r"], ["y_end", "z_end", "Y", "O", "U", "S", "K", "F", "M", "dom", "quiet"],
+                                     ca.horzcat(*Kin), F, M, dom)],
+            ["y", "z", "c", "d", "r"], ["y_end", "z_end", "Y", "O", "U", "S", "K", "F", "M", "dom"],
         )
-
-    def _quiet(self) -> ca.Function:
-        """``quiet(O, Y_next, F, dom, lo, hi) -> 1`` when no stop rule can fire in the period
-        (else 0): every observation row inside [lo, hi] (NaN is not), every domain margin
-        above 1e-12, and every entry of F and of the states after each sub-step (Y_next, the
-        last y_end) within 1e300 (so finite, and so are their sums). With lo, hi the stop rules'
-        bounds (:meth:`toolkit.simulation.stops.StopRules.bounds`) it is the pre-test
-        :class:`toolkit.compiled.replay.StopScan` ran over the rows in NumPy, done here once per
-        period instead (about 75 us a chunk in NumPy)."""
-        O, Yn = ca.SX.sym("O", OBS.size, self.P), ca.SX.sym("Y_next", self.ny, self.P)
-        F, dom, lo, hi = ca.SX.sym("F", 3), ca.SX.sym("dom", self.n_dom), ca.SX.sym("lo", OBS.size), ca.SX.sym("hi", OBS.size)
-        lo_P, hi_P = ca.repmat(lo, 1, self.P), ca.repmat(hi, 1, self.P)
-        tests = [ca.vec(O >= lo_P), ca.vec(O <= hi_P), dom > 1e-12, ca.fabs(F) <= 1e300, ca.vec(ca.fabs(Yn) <= 1e300)]
-        flag = ca.logic_all(ca.vertcat(*tests))
-        return ca.Function("stop_quiet", [O, Yn, F, dom, lo, hi], [ca.if_else(flag, 1, 0)],
-                           ["O", "Y_next", "F", "dom", "lo", "hi"], ["quiet"])
 
     def with_reference(self, p_ctl, r):
         """p_ctl with its reference slot replaced by r (p_ctl itself for a law without one)."""
@@ -263,16 +246,25 @@ class CompiledLoop:
         calling convention (``chunk``, ``chunk_work``, ``chunk_checkout``, ``chunk_release``).
         Period k reads flags[k], C's, D's and R's k-th columns and the state that period k - 1
         wrote into Y_end and Z (k = 0: the inputs y, z), and writes its outputs straight into
-        the k-th slices of the results: nothing is copied beyond what ``period`` does."""
+        the k-th slices of the results: nothing is copied beyond what ``period`` does.
+
+        ``quiet[k]`` (an 11th result, compiled only) is 1 when no stop rule can fire in period k,
+        else 0: every observation entry inside c's [stop_lo, stop_hi] (NaN is not), every domain
+        margin above 1e-12, and every entry of F and of the states after each sub-step (Y's
+        columns 1..P-1, then y_end) within 1e300 (finite, and so are their sums). With the stop
+        rules' bounds (:meth:`toolkit.simulation.stops.StopRules.bounds`) it is the pre-test that
+        :class:`toolkit.compiled.replay.StopScan` ran over the rows in NumPy (about 75 us a chunk),
+        here a few nanoseconds a period; CasADi's scalar SX version of it cost ~300 ns."""
         P, ny, nz = self.P, self.ny, self.nz
         arg_step = [1, self.C.size, self.nd * P, REFERENCE.size]  # flags, C, D, R per period
-        res_step = [ny, nz, ny * P, OBS.size * P, N_ROTORS * P, INNER_OUT.size * P, 7 * P, 3, self.n_mon, self.n_dom, 1]
+        res_step = [ny, nz, ny * P, OBS.size * P, N_ROTORS * P, INNER_OUT.size * P, 7 * P, 3, self.n_mon, self.n_dom]
         res_lines = "\n".join(f"    res1[{i}] = res[{i}] ? res[{i}] + k * {n} : 0;" for i, n in enumerate(res_step))
+        lo, hi = self.C["stop_lo"].start, self.C["stop_hi"].start
         return f"""
 /* chunk: {self.chunk_periods} periods of period() (toolkit.compiled.loop.CompiledLoop._chunk_c) */
 CASADI_SYMBOL_EXPORT int chunk(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
   const casadi_real** arg1 = arg + 6;
-  casadi_real** res1 = res + 11;
+  casadi_real** res1 = res + 11;  /* period's ten results (and its scratch) after chunk's eleven */
   casadi_int k;
   for (k = 0; k < {self.chunk_periods}; ++k) {{
     arg1[0] = arg[2] + k * {arg_step[0]};
@@ -283,6 +275,18 @@ CASADI_SYMBOL_EXPORT int chunk(const casadi_real** arg, casadi_real** res, casad
     arg1[5] = arg[5] + k * {arg_step[3]};
 {res_lines}
     if (period(arg1, res1, iw, w, 0)) return 1;
+    if (res[10]) {{
+      const casadi_real *lo = arg1[3] + {lo}, *hi = arg1[3] + {hi}, *o = res1[3], *yn = res1[2] + {ny};
+      int ok = 1;
+      casadi_int i, j;
+      for (j = 0; j < {P}; ++j)
+        for (i = 0; i < {OBS.size}; ++i) ok &= (o[j * {OBS.size} + i] >= lo[i]) & (o[j * {OBS.size} + i] <= hi[i]);
+      for (i = 0; i < {self.n_dom}; ++i) ok &= res1[9][i] > 1e-12;
+      for (i = 0; i < 3; ++i) ok &= fabs(res1[7][i]) <= 1e300;
+      for (i = 0; i < {ny * (P - 1)}; ++i) ok &= fabs(yn[i]) <= 1e300;
+      for (i = 0; i < {ny}; ++i) ok &= fabs(res1[0][i]) <= 1e300;
+      res[10][k] = ok;
+    }}
   }}
   return 0;
 }}
@@ -310,7 +314,7 @@ CASADI_SYMBOL_EXPORT void chunk_release(int mem) {{ (void) mem; }}
     def constants(self, p_ctl, plant_params: PlantParams, gains, psi_d: float, dt_c: float, z_lower, z_upper,
                   stop_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """The ``c`` vector (:attr:`C`) of one sample; ``stop_bounds`` (lo, hi) per observation
-        column for the ``quiet`` output (None: -inf, inf, which only NaN leaves)."""
+        column for the compiled chunk's ``quiet`` flags (None: -inf, inf, which only NaN leaves)."""
         self.check_params(plant_params)
         lo, hi = stop_bounds if stop_bounds is not None else (np.full(OBS.size, -np.inf), np.full(OBS.size, np.inf))
         values = {"p_ctl": p_ctl, "plant_p": runtime_plant_vector(plant_params), "gains": gains, "psi_d": psi_d,
@@ -348,7 +352,8 @@ CASADI_SYMBOL_EXPORT void chunk_release(int mem) {{ (void) mem; }}
         """Run one sample over ``n_periods`` periods (chunks of :attr:`chunk_periods`, then
         single periods). Arrays, rows in time: Y (P n, ny), O, U, S, K (7: T, r_h, v_h),
         F (n, 3), Z (n, nz: z after each update), M (n, n_mon), dom (n, n_dom), quiet (n,) (1:
-        no stop rule can fire in that period). ``D`` is (P n, 6)
+        no stop rule can fire in that period, :meth:`_chunk_c`; 0 in the tail, and everywhere on
+        the VM, which does not compute it). ``D`` is (P n, 6)
         (world-frame forces per plant step: quad, payload), ``flags`` (n,) (1: a disturbance in
         that period; a drag loop: (P n, 9), the wind [m/s] per plant step after the forces),
         ``R`` (n, :data:`REFERENCE`) the reference at each period's start (None: the
@@ -364,6 +369,7 @@ CASADI_SYMBOL_EXPORT void chunk_release(int mem) {{ (void) mem; }}
                   "S": (n_rows, INNER_OUT.size), "K": (n_rows, 7), "F": (n_periods, 3), "Z": (n_periods, self.nz),
                   "M": (n_periods, self.n_mon), "dom": (n_periods, self.n_dom), "quiet": (n_periods,)}
         out = {k: np.empty(s) for k, s in shapes.items()}
+        out["quiet"][:] = 0.0
         y = np.array(y0, dtype=float).reshape(self.ny)
         z = np.array(z0, dtype=float).reshape(self.nz)
         c = np.ascontiguousarray(c, dtype=float).reshape(self.C.size)
@@ -399,8 +405,10 @@ CASADI_SYMBOL_EXPORT void chunk_release(int mem) {{ (void) mem; }}
             chunk.bind_res_rows(1, out["Z"], k0, k0 + K)
             for i, k in enumerate(("Y", "O", "U", "S", "K"), start=2):
                 chunk.bind_res_rows(i, out[k], k0 * P, (k0 + K) * P)
-            for i, k in enumerate(("F", "M", "dom", "quiet"), start=7):
+            for i, k in enumerate(("F", "M", "dom"), start=7):
                 chunk.bind_res_rows(i, out[k], k0, k0 + K)
+            if isinstance(chunk, _NativeCaller):  # the compiled chunk's eleventh result
+                chunk.bind_res_rows(10, out["quiet"], k0, k0 + K)
             chunk()
             if stopped is not None and stopped(out, (k0 + K) * P):
                 out["rows"] = (k0 + K) * P
@@ -408,7 +416,7 @@ CASADI_SYMBOL_EXPORT void chunk_release(int mem) {{ (void) mem; }}
         if q:  # the last chunk (cur = (q - 1) % 2) wrote ys' rows cur K .. (cur + 1) K - 1
             y, z = ys[((q - 1) % 2 + 1) * K - 1].copy(), out["Z"][q * K - 1].copy()
         y_next = np.empty_like(y)
-        # period: (flag, y, z, c, d, r) -> (y_end, z_end, Y, O, U, S, K, F, M, dom, quiet)
+        # period: (flag, y, z, c, d, r) -> (y_end, z_end, Y, O, U, S, K, F, M, dom)
         period.bind_arg(3, c)
         for k0 in range(q * K, n_periods):
             rows = slice(k0 * P, (k0 + 1) * P)
@@ -417,7 +425,7 @@ CASADI_SYMBOL_EXPORT void chunk_release(int mem) {{ (void) mem; }}
                     period.bind_arg(i, a)
             for i, k in enumerate(("Y", "O", "U", "S", "K"), start=2):
                 period.bind_res(i, out[k][rows])
-            for i, k in enumerate(("F", "M", "dom", "quiet"), start=7):
+            for i, k in enumerate(("F", "M", "dom"), start=7):
                 period.bind_res(i, out[k][k0:k0 + 1])
             period.bind_res(0, y_next)
             period.bind_res(1, out["Z"][k0])

@@ -110,8 +110,8 @@ class StopScan:
     since nothing before that row stops the run, the first stop found there is the run's.
     :meth:`final` is :func:`first_stop` from ``clean`` to the record's end, in absolute rows.
 
-    ``in_loop``: the loop's ``quiet`` output (:meth:`toolkit.compiled.loop.CompiledLoop._quiet`)
-    was computed with :attr:`bounds` (``loop.constants(..., stop_bounds=scan.bounds)``); then
+    ``in_loop``: the compiled chunk's ``quiet`` flags (:meth:`toolkit.compiled.loop.CompiledLoop._chunk_c`)
+    were computed with :attr:`bounds` (``loop.constants(..., stop_bounds=scan.bounds)``); then
     the pre-test reads one flag per period instead of passing over the rows (a flag of 1 implies
     every test of the row pass below; a 0 only sends the rows to the candidate search, as before)."""
 

@@ -159,7 +159,7 @@ def run_sample_rows(loop: CompiledLoop, scenario: Scenario, controller: CasadiLa
     # the stop rules' bounds go into the loop, whose quiet flag per period replaces the scan's pass over the rows
     c = loop.constants(controller.p, params, scenario.inner.vector(), scenario.task.yaw, controller.dt,
                        controller.z_lower, controller.z_upper, stop_bounds=scan.bounds)
-    scan.in_loop = scan.bounds is not None
+    scan.in_loop = scan.bounds is not None and loop.engine == "compiled"  # (the VM does not compute it)
     n_steps, N = horizon_of(scenario, loop.P, loop.dt)
     D, flags = disturbance_table(scenario, N, loop.P, loop.dt)
     if R is None:
