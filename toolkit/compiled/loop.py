@@ -201,14 +201,20 @@ class CompiledLoop:
 
             def step(yk, u, dk, pk):
                 return free(yk, u, pk)
+        sub = {held: self._substep(twin, inner, disturbed, held) for held in {False, self.attitude_every > 1}}
         Y, O, U, S, Kin = [], [], [], [], []
         yk, u, sig = y, None, None
         for j in range(P):
-            obs, r_h, v_h, T = (obs0, r_h0, v_h0, T0) if j == 0 else twin.kinematics(yk, pp)
-            if j % self.attitude_every == 0:
+            if j == 0:  # the law needed obs0 first
+                obs, r_h, v_h, T = obs0, r_h0, v_h0, T0
                 u, sig = inner(obs, F, psi, gains)
+                y_next = step(yk, u, d[:, j], pp)
+            elif j % self.attitude_every == 0:
+                obs, r_h, v_h, T, u, sig, y_next = sub[False](yk, F, psi, gains, pp, d[:, j])
+            else:  # zero-order hold of the rotor command and the inner loop's signals
+                obs, r_h, v_h, T, y_next = sub[True](yk, u, pp, d[:, j])
             Y.append(yk), O.append(obs), U.append(u), S.append(sig), Kin.append(ca.vertcat(T, r_h, v_h))
-            yk = step(yk, u, d[:, j], pp)
+            yk = y_next
         mons = []
         if self.monitors:
             zero = ca.MX.zeros(3)
@@ -226,6 +232,34 @@ class CompiledLoop:
                                      ca.horzcat(*Kin), F, M, dom)],
             ["y", "z", "c", "d", "r"], ["y_end", "z_end", "Y", "O", "U", "S", "K", "F", "M", "dom"],
         )
+
+    def _substep(self, twin, inner, disturbed: bool, held: bool) -> ca.Function:
+        """One plant sub-step after the first, as one SX Function with its common subexpressions
+        shared (``ca.cse``): the observation and kinematics at y (``twin.kinematics``), the inner
+        loop on them (``held``: no inner loop, the rotor command u held), then the RK4 step from y:
+        ``(y, F, psi_d, gains, plant_p, d) -> (obs, r_h, v_h, T, u, signals, y_next)``, held:
+        ``(y, u, plant_p, d) -> (obs, r_h, v_h, T, y_next)``. The kinematics and the step's first
+        stage evaluate the same sines, cosines and placements of y's joint angles: about a
+        quarter of a sub-step's trigonometric calls went twice, in two C functions. The same
+        operations on the same numbers as the separate Functions (tests/test_compiled.py holds
+        the loop to the reference loop; the campaign's arrays are unchanged to the bit)."""
+        ys, ps, dks = ca.SX.sym("y", self.ny), ca.SX.sym("plant_p", RUNTIME_PLANT.size), ca.SX.sym("d", self.nd)
+        obs, r_h, v_h, T = twin.kinematics(ys, ps)
+        if held:
+            us = ca.SX.sym("rotor_cmd", N_ROTORS)
+            u, ins, names = us, [ys, us, ps, dks], ["y", "rotor_cmd", "plant_p", "d"]
+        else:
+            Fs, psi, gains = ca.SX.sym("F", 3), ca.SX.sym("psi_d"), ca.SX.sym("gains", INNER_GAINS.size)
+            u, sig = inner(obs, Fs, psi, gains)
+            ins, names = [ys, Fs, psi, gains, ps, dks], ["y", "F", "psi_d", "gains", "plant_p", "d"]
+        zero = ca.SX.zeros(3)  # a period without a disturbance: the step built without its terms
+        dq, dp = (dks[:3], dks[3:6]) if disturbed else (zero, zero)
+        y_next = twin.step_drag(ys, u, dq, dp, dks[6:9], ps) if self.drag else twin.step(ys, u, dq, dp, ps)
+        outs, out_names = [obs, r_h, v_h, T], ["obs", "r_h", "v_h", "T"]
+        if not held:
+            outs, out_names = outs + [u, sig], out_names + ["rotor_cmd", "signals"]
+        name = f"substep_{'disturbed' if disturbed else 'free'}{'_held' if held else ''}"
+        return ca.Function(name, ins, ca.cse(outs + [y_next]), names, out_names + ["y_next"])
 
     def with_reference(self, p_ctl, r):
         """p_ctl with its reference slot replaced by r (p_ctl itself for a law without one)."""
