@@ -509,3 +509,117 @@ def test_stop_scan_finds_first_stops_stop_chunk_by_chunk(where):
         got = scan.final(out, n)
         assert got == ref, (where, row)
         assert (ref.kind == "finished") == (where in ("domain candidate", "none"))
+
+
+def test_chunks_hand_each_period_the_last_ones_state(system):
+    """The compiled chunk (a C loop over ``period``, each period's outputs written in place) and
+    the VM's (``period.mapaccum``) give, bit for bit, what the same engine's ``period`` gives
+    called once per control period: 3 chunks of 7 periods and a tail of 4, a pulse in some
+    periods (the flag switches branch inside a chunk and across its boundary), a law with a
+    state and monitors; the two engines agree to 1e-12 (the VM's last bits are its own)."""
+    sc = load_scenario("case2", ["duration_s=0.2"])
+    ctl = make_controller("pid", sc)  # its integrals change every period
+    twin = build_twin_plant(system.model, 1e-3, runtime_params=True)
+    y, ydot, pp = ca.SX.sym("y", 22), ca.SX.sym("y_dot", 22), ca.SX.sym("plant_p", RUNTIME_PLANT.size)
+    z, p = ca.SX.sym("z", ctl.z0.size), ca.SX.sym("p", ctl.p.size)
+    monitors = [ca.Function("tension", [y, ydot, z, p, pp], [twin.tension(y, pp)]),
+                ca.Function("raw", [y, ydot, z, p], [ca.vertcat(ydot, z)])]
+    loop = CompiledLoop(system, ctl.law, ctl.z0.size, sc.rates, monitors=monitors, chunk_periods=7)
+    assert loop.engine == "compiled" and loop.n_mon > 0 and loop.nz > 0
+    P, n = loop.P, 3 * 7 + 4
+    c = loop.constants(ctl.p, sc.plant, sc.inner.vector(), sc.task.yaw, ctl.dt, ctl.z_lower, ctl.z_upper)
+    D = np.zeros((P * n, 6))
+    D[P * 5 + 2:P * 9, 3] = 0.4  # periods 5..8: across the first chunk's end
+    D[P * 22:P * 23, 0] = -0.3  # a tail period
+    flags = np.any(D.reshape(n, -1) != 0, axis=1).astype(float)
+    y0 = sc.initial_state(loop.layout, sc.plant)
+    engines = {"compiled": loop.callers(), "vm": (compiled.loop._BufferCaller(loop.chunk), compiled.loop._BufferCaller(loop.period))}
+    keys = ("Y", "O", "U", "S", "K", "F", "Z", "M", "dom")
+    chunked = {engine: loop.evaluate(y0, ctl.z0, c, D, flags, n, callers) for engine, callers in engines.items()}
+    loop.chunk_periods = n + 1  # evaluate's chunk count is n // chunk_periods: every period alone now
+    try:
+        single = {engine: loop.evaluate(y0, ctl.z0, c, D, flags, n, callers) for engine, callers in engines.items()}
+    finally:
+        loop.chunk_periods = 7
+    for engine in engines:
+        for key in keys:
+            np.testing.assert_array_equal(chunked[engine][key], single[engine][key], err_msg=f"{engine} {key}")
+    for key in keys:
+        assert _diff(chunked["compiled"][key], chunked["vm"][key]) <= 1e-12, key
+
+
+def _quiet_expected(out: dict, lo, hi, P: int) -> np.ndarray:
+    """The compiled chunk's quiet flag of each period the run computed, from its rows in NumPy;
+    the last computed period's only from its rows (its y_end is no row of Y)."""
+    k = out["rows"] // P
+    O = out["O"][:k * P].reshape(k, P, -1)
+    with np.errstate(invalid="ignore"):
+        ok = ((O >= lo) & (O <= hi)).all(axis=(1, 2)) & (out["dom"][:k] > 1e-12).all(axis=1) & (np.abs(out["F"][:k]) <= 1e300).all(axis=1)
+        nxt = np.abs(out["Y"][1:k * P]) <= 1e300  # the states after each sub-step
+        ok[:-1] &= nxt[:(k - 1) * P].reshape(k - 1, P, -1).all(axis=(1, 2))
+        ok[-1] &= nxt[(k - 1) * P:].all()
+    return ok
+
+
+def _check_quiet(out: dict, lo, hi, P: int) -> int:
+    """Assert the compiled flags are the NumPy ones; the number of periods flagged 0."""
+    quiet, expect = out["quiet"][:out["rows"] // P] == 1, _quiet_expected(out, lo, hi, P)
+    np.testing.assert_array_equal(quiet[:-1], expect[:-1])
+    assert not quiet[-1] or expect[-1]  # the last period's flag holds its y_end too
+    return int((~quiet).sum())
+
+
+def test_the_loops_quiet_flag_is_the_stop_scans_pretest_on_seeded_campaign_samples(monkeypatch):
+    """The compiled chunk's per-period ``quiet`` flag (the summary path's stop pre-test, in C) is
+    the pre-test StopScan ran over the rows in NumPy (every observation inside StopRules.bounds,
+    every domain margin above 1e-12, a finite force and finite next states): on seeded Case 2
+    samples of ``proposed`` (some leave the box and stop early; each run's stop is first_stop's
+    over every row it computed), on one of them again with bounds at each column's quartiles
+    (every column's lower and upper test decides some periods), and on a law whose force turns
+    NaN (the finite tests)."""
+    from toolkit.compiled import run_sample_rows
+    from toolkit.simulation.stops import StopRules
+    from verification import campaign
+
+    seen = []
+    real = campaign.run_sample_rows
+
+    def spy(loop, scenario, controller, params, y0, *args, **kwargs):
+        out, stop = real(loop, scenario, controller, params, y0, *args, **kwargs)
+        seen.append((loop, scenario, controller, params, y0, out, stop))
+        return out, stop
+
+    monkeypatch.setattr(campaign, "run_sample_rows", spy)
+    campaign.run_serial(campaign.CampaignSpec(case="case2", controller="proposed", plant="multibody", seed=0, samples=16))
+    assert len(seen) == 16
+    early, unquiet = 0, 0
+    for loop, sc, ctl, params, _, out, stop in seen:
+        P = loop.P
+        unquiet += _check_quiet(out, *StopRules(sc.task.set_point, sc.limits, params.cable_min_length).bounds(), P)
+        n = min(out["rows"], int(round(sc.duration_s / loop.dt)) + 1)
+        assert stop == first_stop(out["O"], out["Y"], out["F"], out["dom"], ctl, sc, params.cable_min_length, n, P, loop.dt)
+        early += out["rows"] < P * out["F"].shape[0]
+    assert early >= 2 and unquiet >= 2  # runs stopped at a chunk, and the flag said so there
+
+    loop, sc, ctl, params, y0, out, _ = next(s for s in seen if s[5]["rows"] == s[0].P * s[5]["F"].shape[0])
+    P, n_periods = loop.P, 2 * loop.chunk_periods
+    D, flags = disturbance_table(sc, n_periods, P, loop.dt)
+    R = compiled.reference_table(sc, n_periods, P, loop.dt)
+    wide = np.full(OBS.size, np.inf)
+    for i in range(OBS.size):
+        for side, q in ((0, 0.25), (1, 0.75)):  # one column's lower, then upper bound at a quartile of its values
+            bounds = [-wide, wide.copy()]
+            bounds[side] = bounds[side].copy()
+            bounds[side][i] = np.quantile(out["O"][:P * n_periods, i], q)
+            c = loop.constants(ctl.p, params, sc.inner.vector(), sc.task.yaw, ctl.dt, ctl.z_lower, ctl.z_upper, stop_bounds=bounds)
+            got = loop.evaluate(y0, ctl.z0, c, D, flags, n_periods, R=R)
+            got["rows"] = P * n_periods
+            flagged = _check_quiet(got, *bounds, P)
+            assert flagged > 0 or np.ptp(out["O"][:P * n_periods, i]) == 0, (i, side)
+
+    sc = load_scenario("case1", ["duration_s=4"])
+    nan_ctl = _nan_law_controller(sc, system_for(sc))
+    nan_loop = compiled.get_loop(system_for(sc), nan_ctl, sc.rates)
+    out, stop = run_sample_rows(nan_loop, sc, nan_ctl, sc.plant, sc.initial_state(nan_loop.layout, sc.plant))
+    assert "non-finite force command" in stop.reason and not np.isfinite(out["F"][:out["rows"] // nan_loop.P]).all()
+    assert _check_quiet(out, *StopRules(sc.task.set_point, sc.limits, sc.plant.cable_min_length).bounds(), nan_loop.P) >= 1
