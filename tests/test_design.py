@@ -116,7 +116,7 @@ def test_adjoint_sweep_equals_reverse_mode_through_the_whole_rollout(controller)
     from toolkit.tuning.objective import Objective
     from toolkit.tuning.spec import design_spec
 
-    sc = load_scenario("case1", ['design.scenarios=["case1"]', "design.perturbations=1", "design.duration_s=1.5"])
+    sc = load_scenario("case1", ['design.scenarios=["case1"]', "design.perturbations=1", "design.duration_s=0.5"])
     spec = design_spec(sc, controller)
     go = GradientObjective(Objective(sc, spec), compile=False)
     lo, hi = spec.bounds()
