@@ -18,15 +18,13 @@ from toolkit.compiled.rollout import (
     compilable,
     disturbance_table,
     horizon_of,
-    PreparedRollout,
     law_controller,
-    prepare_rollout,
     reference_table,
     rollout,
     run_sample,
     run_sample_rows,
 )
 
-__all__ = ["CHUNK_PERIODS", "BatchResult", "BatchRunner", "CompiledLoop", "PreparedRollout", "Rollout", "SampleSummaries", "StopScan", "compilable",
-           "disturbance_table", "get_loop", "horizon_of", "law_controller", "monitor_labels", "prepare_rollout", "record_rows", "reference_table",
+__all__ = ["CHUNK_PERIODS", "BatchResult", "BatchRunner", "CompiledLoop", "Rollout", "SampleSummaries", "StopScan", "compilable",
+           "disturbance_table", "get_loop", "horizon_of", "law_controller", "monitor_labels", "record_rows", "reference_table",
            "rollout", "rollout_batch", "run_sample", "run_sample_rows", "valid_periods", "worst_order"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import casadi as ca
 import numpy as np
@@ -115,22 +115,7 @@ def rollout(scenario: Scenario, controller, *, y0=None, plant_params=None, monit
     compiled says so (one line) and runs on the reference path. Same trajectory as the
     reference loop to rounding, same ExitStatus and reason.
     """
-    return prepare_rollout(scenario, controller, y0=y0, plant_params=plant_params, monitors=monitors, compile=compile,
-                           controller_params=controller_params).run()
 
-
-@dataclasses.dataclass(frozen=True)
-class PreparedRollout:
-    """A :func:`rollout` with everything built (the loop, the law, the sample's constants):
-    ``run()`` only runs it (each call with its own callers: runs may go on threads)."""
-
-    run: Callable[[], Rollout]
-
-
-def prepare_rollout(scenario: Scenario, controller, *, y0=None, plant_params=None, monitors: Sequence[ca.Function] = (),
-                    compile: bool = True, controller_params: str = "matched") -> PreparedRollout:
-    """:func:`rollout` in two steps: this one builds (CasADi work: keep it on one thread), the
-    returned ``run()`` runs."""
     _check_controller_params(controller_params)
     params = _params_of(scenario, plant_params)
     named = isinstance(controller, str)
@@ -138,13 +123,12 @@ def prepare_rollout(scenario: Scenario, controller, *, y0=None, plant_params=Non
     reason = compilable(probe)
     if reason is not None:
         warn_once(reason)
-        mode = controller_params if named else "object"
-        return PreparedRollout(lambda: _reference_rollout(scenario, controller, params, y0, monitors, mode))
+        return _reference_rollout(scenario, controller, params, y0, monitors, controller_params if named else "object")
     system = build_system(_fixed_part(params, scenario.plant), 1.0 / scenario.rates.plant_hz)
     loop = get_loop(system, probe, scenario.rates, monitors, compile, drag=scenario.wind.drag)
     mode = controller_params if named else "nominal"
     sample = _sample(loop, scenario, controller if named else None, params, y0, mode, probe)
-    return PreparedRollout(lambda: _run_full(loop, scenario, sample))
+    return _run_full(loop, scenario, sample)
 
 
 def _fixed_part(params: PlantParams, like: PlantParams) -> PlantParams:

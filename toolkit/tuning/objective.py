@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from toolkit.compiled import prepare_rollout
+from toolkit.compiled import rollout
 from toolkit.errors import QuadloadError
 from toolkit.laws import make_controller
 from toolkit.model.barrier import box_margin
@@ -32,7 +32,6 @@ from toolkit.model.design import DesignModel
 from toolkit.model.linearise import closed_loop_linearisation
 from toolkit.simulation.run import plant_setting, run_scenario, scenario_for, system_for
 from toolkit.simulation.scenario import Scenario, load_scenario, scenario_from_mapping, with_tables
-from toolkit.simulation.trajectory import Trajectory
 from toolkit.tuning.spec import DesignSpec
 
 SCENARIOS_KEPT = 64  # scenarios with a decision vector's gains that an Objective keeps (see Objective.scenario_at)
@@ -159,29 +158,15 @@ class Objective:
         key = (id(scenario), np.asarray(theta, float).tobytes())
         return self._at.get(key, lambda: with_theta(scenario, self.spec, theta))
 
-    def _prepare(self, case: Case, sc: Scenario, ctl) -> Callable[[], Trajectory]:
-        """One case's run of the controller ``ctl`` built for ``sc`` (the nominal plant), built:
-        a call that runs it and gives the trajectory."""
+    def _simulate(self, case: Case, sc: Scenario, ctl):
+        """One case's trajectory with the controller ``ctl`` built for ``sc`` (the nominal plant)."""
         if self.engine == "compiled":
-            prepared = prepare_rollout(sc, ctl, plant_params=case.plant or None, compile=self.compile)
-            return lambda: prepared.run().trajectory
+            return rollout(sc, ctl, plant_params=case.plant or None, compile=self.compile).trajectory
         # the plant's reference loop (pin.aba on the multibody plant) on the true plant, the controller built for the nominal one
         true = copy.deepcopy(dict(sc.raw))
         true["plant"] = {**true.get("plant", {}), **case.plant}
         sc_true = scenario_from_mapping(true, sc.path)
-        return lambda: run_scenario(sc_true, ctl, plant=self.plant)
-
-    @staticmethod
-    def _run_all(runs: list[Callable[[], Trajectory]], progress=None) -> list[Trajectory]:
-        """The trajectories of ``runs`` (from :meth:`_prepare`), in order, one after the other
-        (on two threads a 20 s evaluation took 0.69-0.78 s against 0.40-0.51 s: most of a
-        rollout is Python around the compiled loop, under the GIL). ``progress()`` after each."""
-        out = []
-        for run in runs:
-            out.append(run())
-            if progress is not None:
-                progress()
-        return out
+        return run_scenario(sc_true, ctl, plant=self.plant)
 
     def evaluate(self, theta: np.ndarray, detail: bool = False, progress=None):
         """(J, c) at theta, from full rollouts (exact: no smoothing). ``detail`` adds per-case
@@ -200,25 +185,17 @@ class Objective:
         worst = dict.fromkeys(CONSTRAINT_NAMES, math.inf)
         rows = []
         abscissa: dict[int, float] = {}  # per scenario: the law is built for its nominal plant whatever the case's
-        # every case built first (CasADi work), then run, then summed in case order
-        built: list[tuple] = []
         for case in self.cases:
             try:
                 sc = self.scenario_at(case.scenario, theta)
                 system = system_for(sc)
                 ctl = make_controller(s.controller, scenario_for(sc, self.plant))
-                built.append((sc, system, ctl, self._prepare(case, sc, ctl)))
             except QuadloadError as exc:  # e.g. an LQR weight set with no stabilising solution
-                built.append((str(exc),))
-        trajectories = iter(self._run_all([b[3] for b in built if len(b) > 1], progress))
-        for case, b in zip(self.cases, built):
-            if len(b) == 1:
                 worst["finished"] = -1.0
-                rows.append({"case": case.label, "error": b[0]})
+                rows.append({"case": case.label, "error": str(exc)})
                 J += 1e6
                 continue
-            sc, system, ctl = b[:3]
-            traj = next(trajectories)
+            traj = self._simulate(case, sc, ctl)
             hover = system.params.total_mass * system.params.gravity
             terms = trajectory_terms(traj, sc.task.set_point, hover)
             finished = traj.finished and traj.t[-1] >= s.duration_s - 1e-9
@@ -248,6 +225,8 @@ class Objective:
                     worst[k] = min(worst[k], v)
             rows.append({"case": case.label, "status": traj.status.value, "reason": traj.reason, "cost": cost, **terms,
                          "barrier_margin_m": margin, "peak_swing_deg": swing, "peak_tilt_deg": tilt, "rotor_margin_N": rotor})
+            if progress is not None:
+                progress()
         g = np.array([worst[k] for k in CONSTRAINT_NAMES])
         g.flags.writeable = False
         return J, g, rows
