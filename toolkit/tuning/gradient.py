@@ -421,10 +421,9 @@ class GradientObjective:
         dF = F - ca.vertcat(0, 0, hover)
         stage = dt * ca.sum2(w_pos * t_sub * pos + w_swing * t_sub * swing) + w_eff * P * dt * ca.sumsqr(dF)
         step = ca.Function("design_period", [y, z, cc, tk, task], [y_end, z_end, ca.vertcat(stage, _worst_of(O, S, k_c, f_max))])
-        # the trajectory's last row (t = duration): the next period's first plant step, as the
-        # compiled loop computes it
-        nxt = loop.period_free(y, z, cc, ca.MX.zeros(6, P), loop.own_reference(cc))
-        last = ca.Function("design_last_row", [y, z, cc, task], [_worst_of(nxt[3][:, 0], nxt[5][:, 0], task[3:6], f_max)])
+        # the trajectory's last row (t = duration): the first plant step of a period from the last
+        # state, as the compiled loop computes it (the same period expression as the step's)
+        last = ca.Function("design_last_row", [y, z, cc, task], [_worst_of(O[:, 0], S[:, 0], task[3:6], f_max)])
         return step, last, N
 
     @staticmethod
