@@ -271,7 +271,7 @@ def with_tables(scenario: Scenario, edits: Mapping[str, Mapping]) -> Scenario:
     only cross-field rule on ``[inner_loop]``, the reference's acceleration warning, then does not
     apply), only those tables are checked again and the rest of ``scenario`` is kept: what
     ``quadload design`` does to every candidate gain set, 10x faster than re-reading the whole
-    mapping (tests/test_scenario.py checks the two give equal scenarios). Anything else goes
+    mapping (tests/test_design.py checks the two give equal scenarios). Anything else goes
     through :func:`scenario_from_mapping`."""
     laws = law_tables()
     sub = {t: copy.deepcopy(scenario.raw[t]) for t in edits if t in scenario.raw and isinstance(scenario.raw[t], dict)}
