@@ -193,6 +193,8 @@ def test_dask_equals_serial_even_when_a_worker_dies():
     serial = run_serial(spec)
     client = connect("local")
     try:
+        # glibc's adaptive thresholds in the workers, not Dask's trim setting (x1.5 a multibody sample)
+        assert set(client.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_").values()) == {None}
         pids = list(worker_pids(client).values())
         futures = client.map(evaluate_index, [spec] * spec.samples, range(spec.samples), retries=2, pure=False)
         got, killed = {}, False
@@ -216,6 +218,23 @@ def test_dask_equals_serial_even_when_a_worker_dies():
         assert a["index"] == b["index"]
         assert a["max_vdot"] == b["max_vdot"]
         assert a["barrier_min_margin"] == b["barrier_min_margin"]
+
+
+def test_workers_of_an_external_scheduler_with_dask_s_trim_setting_are_warned(capsys):
+    """An external cluster started with Dask's defaults (MALLOC_TRIM_THRESHOLD_=65536 in its workers):
+    connecting says so in one line, naming the setting that fixes it; the campaign still runs."""
+    from dask.distributed import LocalCluster
+
+    from verification.campaign import TRIM_KEY, close, connect
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as external:
+        client = connect(external.scheduler_address)
+        try:
+            assert set(client.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_").values()) == {"65536"}
+        finally:
+            close(client, external.scheduler_address)
+    err = capsys.readouterr().err
+    assert "1 of the scheduler's workers run with MALLOC_TRIM_THRESHOLD_ set" in err and f"{TRIM_KEY}: null" in err
 
 
 def test_unreachable_scheduler_fails_fast():

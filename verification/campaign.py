@@ -24,7 +24,7 @@ import numpy as np
 from toolkit import interrupt
 from toolkit.compiled import get_loop, horizon_of, record_rows, reference_table, run_sample, run_sample_rows, valid_periods
 from toolkit.compiled.replay import _record, _Sample
-from toolkit.errors import QuadloadError
+from toolkit.errors import QuadloadError, warn_once
 from toolkit.laws import make_controller, spec_of
 from toolkit.laws.base import CasadiLawController
 from toolkit.model.design import DesignModel
@@ -386,21 +386,41 @@ def connect(scheduler: str | None, n_workers: int = 2):
     An unreachable address fails within 10 s, naming the address. The local workers start with
     SIGINT ignored: Ctrl-C stops the campaign here, and this process shuts them down (no worker
     prints a traceback)."""
+    import dask
     from dask.distributed import Client, LocalCluster  # start-up: about 1 s to import, and serial campaigns never need it
 
     check_scheduler(scheduler)
     if scheduler in (None, "local"):
-        with interrupt.children_ignore_sigint():
+        # Dask's nanny starts its workers with MALLOC_TRIM_THRESHOLD_=65536 (pre-spawn-environ); any such
+        # setting freezes glibc's mmap threshold at 128 KiB, so every array of a sample's 20,000-row record is
+        # mmapped and unmapped again: ~5,600 page faults a full 20 s sample and x1.5 its serial cost. The
+        # local workers keep glibc's adaptive thresholds (python examples/worker_allocator.py measures both).
+        with dask.config.set({TRIM_KEY: None}), interrupt.children_ignore_sigint():
             cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                    silence_logs=logging.CRITICAL)
         return Client(cluster)
     try:
-        return Client(scheduler, timeout="10s")
+        client = Client(scheduler, timeout="10s")
     except (OSError, TimeoutError) as exc:
         raise QuadloadError(f"cannot reach the Dask scheduler at {scheduler} within 10 s ({type(exc).__name__})") from None
     except (TypeError, ValueError) as exc:  # a tls:// address without Dask's TLS settings lands here
         raise QuadloadError(f"cannot connect to the Dask scheduler at {scheduler}: {str(exc).splitlines()[0]} "
                             "(a tls:// scheduler needs distributed.comm.tls.* in the Dask configuration)") from None
+    warn_trimmed_workers(client)
+    return client
+
+
+TRIM_KEY = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
+
+
+def warn_trimmed_workers(client) -> None:
+    """One warning line when an external cluster's workers run with MALLOC_TRIM_THRESHOLD_ set (Dask's
+    default): multibody samples then cost about x1.5 (see :func:`connect`); the fix is the workers'."""
+    trimmed = [w for w, v in client.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_").items() if v is not None]
+    if trimmed:
+        warn_once(f"{len(trimmed)} of the scheduler's workers run with MALLOC_TRIM_THRESHOLD_ set (Dask's default), which "
+                  "makes multibody samples about 1.5x slower; start them with the Dask setting "
+                  f"{TRIM_KEY}: null")
 
 
 def probe_scheduler(scheduler: str | None) -> None:
