@@ -157,6 +157,32 @@ def test_differentiated_constraints_take_the_exact_values(controller):
         exact = dict(zip(CONSTRAINT_NAMES, g_exact))
         assert np.allclose(g, [exact[k] for k in SMOOTH_CONSTRAINTS], rtol=0, atol=1e-9), (g, g_exact)
         assert J == pytest.approx(J_exact, rel=2e-3)  # the cost: |.| smoothed, rectangle rule
+        # the SQP's re-check of an iterate: the graph's exact cost (trapezoid, |.| unsmoothed, the
+        # last row's held force) and worst values, the exact rollouts' own numbers
+        before = go.exact_from_graph
+        J_graph, g_graph = go.exact(theta)
+        assert go.exact_from_graph == before + 1 and go.exact_rollouts == 0
+        assert J_graph == pytest.approx(J_exact, rel=1e-9, abs=0)
+        assert np.allclose(g_graph, g_exact, rtol=0, atol=1e-9), (g_graph, g_exact)
+
+
+def test_an_iterate_whose_run_may_stop_is_rechecked_on_the_exact_rollouts():
+    """The graph runs every case to the end; the exact rollouts stop at a stop rule. A limit the
+    run crosses (swing 20 deg: Case 1's payload swings to 25 deg at the start's gains) must send the re-check to the exact
+    rollouts (status 'finished' -1 and the missing time charged), not give the graph's numbers."""
+    from toolkit.tuning.gradient import GradientObjective
+    from toolkit.tuning.objective import CONSTRAINT_NAMES, Objective
+    from toolkit.tuning.spec import design_spec
+
+    sc = load_scenario("case1", ['design.scenarios=["case1"]', "design.perturbations=0", "design.duration_s=2"])
+    spec = design_spec(sc, "lqr")
+    objective = Objective(sc, spec, overrides=("limits.max_swing_deg=20",))  # the cases' scenarios take it
+    go = GradientObjective(objective, compile=False)
+    J, g = go.exact(spec.start())
+    assert go.exact_rollouts == 1 and go.exact_from_graph == 0
+    J_exact, g_exact = objective.evaluate(spec.start())
+    assert dict(zip(CONSTRAINT_NAMES, g))["finished"] == -1.0
+    assert J == J_exact and np.array_equal(g, g_exact)
 
 
 def test_tuned_gains_improve_and_hold_on_the_reference_plant(tmp_path):

@@ -39,6 +39,13 @@ What the optimiser sees, and how it matches the exact objective:
 * **the cost** is the same three integrals with ``|x|`` smoothed to sqrt(x^2 + eps^2)
   (eps = :data:`EPS_ABS`, so the position error is differentiable at zero) and the rectangle
   rule over the plant steps: within 0.1 % of the exact (trapezoid) value at tuned gains.
+
+The same graph also gives, as values only (never differentiated), what the SQP's re-check of an
+iterate needs (:meth:`GradientObjective.exact`): the exact cost (trapezoid rule, ``|x|``, the
+nominal hover force and the last row's held force command, as :meth:`Objective.evaluate`) and
+the compiled loop's stop test (every observation inside the stop rules' bounds, every domain
+margin above 1e-12, every entry finite). When no case can stop, the exact rollouts would record
+the same rows, so their numbers come from the graph (equal to 1e-9, tested); else they run.
 """
 
 from __future__ import annotations
@@ -58,7 +65,8 @@ from toolkit.laws import make_controller, spec_of
 from toolkit.model.layouts import OBS
 from toolkit.plant.inner_loop import INNER_OUT
 from toolkit.simulation.run import system_for
-from toolkit.tuning.objective import SAFETY_CONSTRAINTS, Objective, closed_loop_abscissa, with_theta
+from toolkit.simulation.stops import StopRules
+from toolkit.tuning.objective import CONSTRAINT_NAMES, SAFETY_CONSTRAINTS, Objective, closed_loop_abscissa, with_theta
 
 EPS_ABS = 1e-4  # smoothing of |.| in the cost's integrands [m, rad]
 # soft-minimum sharpness per unit of m, deg, deg, N (only the constraint gradients use it)
@@ -76,6 +84,7 @@ N_OUT = 1 + len(KS_RHO)  # what a case's adjoint differentiates: J and the four 
 ONE_BY_ONE_UP_TO = 2
 # (measured, proposed, 20 s: one product 0.24 s of CPU, the Jacobian 0.45 s, the values 0.03 s)
 FD_STEP = 1e-6  # relative step of the central differences of c(theta) for laws not affine in their gains
+TASK_SIZE = 11  # a case's task input: R_d (3), k_c (3), hover force, the three weights, the nominal hover force
 MASKED = 1e4  # a masked entry's value: above every real margin, and exp(-rho * 1e4) is 0 for every rho above
 
 
@@ -109,7 +118,10 @@ class GradientObjective:
             params = sc0.plant.with_overrides(case.plant) if case.plant else sc0.plant
             y0s.append(sc0.initial_state(system.model.layout, params))
             z0s.append(ctl0.z0)
-            tasks.append(np.concatenate([sc0.task.set_point, sc0.task.k_c, [params.total_mass * params.gravity]]))
+            # the hover force of the case's plant (the graph's smoothed cost) and of the nominal one
+            # (Objective.evaluate's exact cost takes its effort about the nominal hover force)
+            tasks.append(np.concatenate([sc0.task.set_point, sc0.task.k_c, [params.total_mass * params.gravity],
+                                         [system.params.total_mass * system.params.gravity]]))
         self._z0 = np.array(z0s)
         self.c0 = self.constants(theta0)
         self._G = self._affine_map(theta0) if self.affine else None
@@ -123,7 +135,8 @@ class GradientObjective:
         # per case, the inputs that do not depend on theta (the weights are an input of the
         # compiled Functions: one artifact serves a whole Pareto sweep)
         self._case_inputs = [(np.ascontiguousarray(y0s[k], float), np.ascontiguousarray(self._z0[k], float).reshape(self._nz),
-                              np.ascontiguousarray(np.concatenate([tasks[k], weights]), float)) for k in range(n_cases)]
+                              np.ascontiguousarray(np.concatenate([tasks[k][:7], weights, tasks[k][7:]]), float))
+                             for k in range(n_cases)]
         step, last, N = self._rollout_parts(self.loop, self._system, spec)
         self._N = N
         # per case: (J, its exact worst margins, their soft minima over time) and the trajectory
@@ -131,9 +144,9 @@ class GradientObjective:
         self.case_function = self._rollout_function(self.loop, step, last, N)
         name = f"design_{spec.controller}_case"
         y0, z0 = ca.MX.sym("y0", self.loop.ny), ca.MX.sym("z0", self.loop.nz)
-        c, task = ca.MX.sym("c", self.loop.C.size), ca.MX.sym("task", 10)
-        J_k, exact_k, soft_k, Y, Z, M = self.case_function(y0, z0, c, task)
-        fg = ca.Function(name, [y0, z0, c, task], [ca.vertcat(J_k, exact_k, soft_k), Y, Z, M], ["y0", "z0", "c", "task"],
+        c, task = ca.MX.sym("c", self.loop.C.size), ca.MX.sym("task", TASK_SIZE)
+        J_k, exact_k, soft_k, Y, Z, M, check_k = self.case_function(y0, z0, c, task)
+        fg = ca.Function(name, [y0, z0, c, task], [ca.vertcat(J_k, exact_k, soft_k, check_k), Y, Z, M], ["y0", "z0", "c", "task"],
                          ["Jgs", "Y", "Z", "M"])
         # the adjoint for one output and for all five (one sweep for several outputs shares the
         # periods' recomputed forward passes; a case that needs only a few takes them one by one).
@@ -153,6 +166,7 @@ class GradientObjective:
         # the per-case values and trajectories at the last theta (read-only)
         self._last: tuple[bytes, np.ndarray, list] | None = None
         self.evaluations = self.gradient_evaluations = 0
+        self.exact_from_graph = self.exact_rollouts = 0
 
     # -- the controller's part: c_k(theta) -----------------------------------------------------------
     def constants(self, theta: np.ndarray) -> np.ndarray:
@@ -167,8 +181,10 @@ class GradientObjective:
                 built[key] = (sc, make_controller(spec.controller, sc))
             sc, ctl = built[key]
             params = sc.plant.with_overrides(case.plant) if case.plant else sc.plant
+            # the stop rules' bounds (the graph's stop test, as the compiled chunk's quiet flags)
+            stop = StopRules(sc.task.set_point, sc.limits, params.cable_min_length).bounds()
             cols.append(self.loop.constants(ctl.p, params, sc.inner.vector(), sc.task.yaw, 1.0 / sc.rates.position_hz,
-                                            ctl.z_lower, ctl.z_upper))
+                                            ctl.z_lower, ctl.z_upper, stop_bounds=stop))
             if not np.array_equal(ctl.z0, self._z0[len(cols) - 1]):
                 raise QuadloadError(f"design: the {spec.controller} law's initial state depends on its gains; the graph holds it fixed")
         return np.array(cols).T
@@ -300,6 +316,40 @@ class GradientObjective:
         worst = np.fmin.reduce(G, axis=1)  # C's fmin, as the compiled minimum (a NaN entry is passed over)
         return J, np.append(worst - self._bounds(), stab)
 
+    def exact(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        """:meth:`Objective.evaluate`'s (J, c) at theta (:data:`CONSTRAINT_NAMES` order) from the
+        graph's rollouts when they show that every case runs to the end: no stop rule can fire
+        at any row (the compiled loop's quiet test, every row and the last), every entry finite.
+        Then the exact rollouts would record these same rows, and J (trapezoid rule, |.|
+        unsmoothed) and the worst values are theirs (equal to 1e-9, tests/test_design.py).
+        Otherwise (a run that may stop, gains the law rejects, a moving reference) the exact
+        rollouts run: :meth:`Objective.evaluate`. :attr:`exact_from_graph` and
+        :attr:`exact_rollouts` count the two ways."""
+        theta = np.asarray(theta, float)
+        if not any(case.scenario.reference.moving for case in self.objective.cases):
+            try:
+                C = self._C(theta)
+                stab = self.stability(theta)
+            except QuadloadError:
+                C = None
+            if C is not None:
+                V = self._case_values(theta, C)[0]
+                J_exact, quiet, finite = V[-3], V[-2], V[-1]
+                if np.all(quiet > 0) and np.all(np.isfinite(finite)) and np.all(np.isfinite(V)):
+                    self.exact_from_graph += 1
+                    n_g = len(KS_RHO)
+                    J = 0.0
+                    for k in range(V.shape[1]):  # in case order, as Objective.evaluate sums them
+                        J += float(J_exact[k] * self._design[k])
+                    G = V[1:1 + n_g] * self._keep + (1.0 - self._keep) * MASKED
+                    g = dict(zip(GRAPH_CONSTRAINTS, np.fmin.reduce(G, axis=1) - self._bounds()))
+                    g |= {"finished": 1.0, "stability": stab}
+                    out = np.array([g[k] for k in CONSTRAINT_NAMES])
+                    out.flags.writeable = False
+                    return J, out
+        self.exact_rollouts += 1
+        return self.objective.evaluate(theta)
+
     def gradients(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(dJ/dtheta, d constraints/dtheta (len(SMOOTH_CONSTRAINTS) x n)): the graph's by
         reverse-mode AD of the soft minima, the stability margin's by forward differences.
@@ -313,7 +363,7 @@ class GradientObjective:
         C = self._C(theta)
         V, trajectories = self._case_values(theta, C)
         n_g, n_cases = len(KS_RHO), V.shape[1]
-        S = V[1 + n_g:] * self._keep + (1.0 - self._keep) * MASKED  # the soft minima over time, masked
+        S = V[1 + n_g:1 + 2 * n_g] * self._keep + (1.0 - self._keep) * MASKED  # the soft minima over time, masked
         weights = np.empty((1 + n_g, n_cases))
         weights[0] = self._design
         for j, name in enumerate(KS_RHO):
@@ -405,9 +455,9 @@ class GradientObjective:
         N = int(round(spec.duration_s / (P * dt)))
         f_max = system.params.thrust_max
         y, z, cc, tk = ca.MX.sym("y", loop.ny), ca.MX.sym("z", loop.nz), ca.MX.sym("c", loop.C.size), ca.MX.sym("t")
-        task = ca.MX.sym("task", 10)  # R_d, k_c, hover force, weights (position, swing, effort)
+        task = ca.MX.sym("task", TASK_SIZE)  # R_d, k_c, hover force, weights (position, swing, effort), nominal hover force
         out = loop.period_free(y, z, cc, ca.MX.zeros(6, P), loop.own_reference(cc))  # the set point the law was built with
-        y_end, z_end, O, S, F = out[0], out[1], out[3], out[5], out[7]
+        y_end, z_end, Y_sub, O, S, F, dom = out[0], out[1], out[2], out[3], out[5], out[7], out[9]
         sp, k_c, hover = task[0:3], task[3:6], task[6]
         w_pos, w_swing, w_eff = task[7], task[8], task[9]
         t_sub = tk + dt * ca.DM(np.arange(P)).T  # times of the period's plant steps
@@ -420,10 +470,19 @@ class GradientObjective:
         swing = sabs(O[OBS.alpha, :]) + sabs(O[OBS.beta, :])
         dF = F - ca.vertcat(0, 0, hover)
         stage = dt * ca.sum2(w_pos * t_sub * pos + w_swing * t_sub * swing) + w_eff * P * dt * ca.sumsqr(dF)
-        step = ca.Function("design_period", [y, z, cc, tk, task], [y_end, z_end, ca.vertcat(stage, _worst_of(O, S, k_c, f_max))])
+        # the exact integrand at each plant step (|.| unsmoothed: Objective.evaluate's), the
+        # period's part of the stop test, and a sum that is finite only if every entry is
+        track, effort = _exact_tracking(O, t_sub, task), _exact_effort(F, task)
+        check = ca.vertcat(ca.sum2(track) + P * effort, track[0] + effort, effort,
+                           _quiet_margin(O, dom, cc[loop.C["stop_lo"]], cc[loop.C["stop_hi"]]),
+                           ca.sum1(ca.sum2(O)) + ca.sum1(ca.sum2(Y_sub)) + ca.sum1(y_end) + ca.sum1(F))
+        step = ca.Function("design_period", [y, z, cc, tk, task], [y_end, z_end, ca.vertcat(stage, _worst_of(O, S, k_c, f_max)), check])
         # the trajectory's last row (t = duration): the first plant step of a period from the last
         # state, as the compiled loop computes it (the same period expression as the step's)
-        last = ca.Function("design_last_row", [y, z, cc, task], [_worst_of(O[:, 0], S[:, 0], task[3:6], f_max)])
+        check_last = ca.vertcat(_exact_tracking(O[:, 0], tk, task),
+                                _quiet_margin(O[:, 0], dom, cc[loop.C["stop_lo"]], cc[loop.C["stop_hi"]]),
+                                ca.sum1(O[:, 0]) + ca.sum1(F))
+        last = ca.Function("design_last_row", [y, z, cc, tk, task], [_worst_of(O[:, 0], S[:, 0], task[3:6], f_max), check_last])
         return step, last, N
 
     @staticmethod
@@ -434,12 +493,20 @@ class GradientObjective:
         period's worst values and the last row's)."""
         P, dt = loop.P, loop.dt
         roll = step.mapaccum("design_rollout", N, [0, 1], [0, 1])
-        y0, z0, c, tsk = ca.MX.sym("y0", loop.ny), ca.MX.sym("z0", loop.nz), ca.MX.sym("c", loop.C.size), ca.MX.sym("task", 10)
+        y0, z0, c, tsk = ca.MX.sym("y0", loop.ny), ca.MX.sym("z0", loop.nz), ca.MX.sym("c", loop.C.size), ca.MX.sym("task", TASK_SIZE)
         res = roll(y0, z0, ca.repmat(c, 1, N), ca.DM(np.arange(N) * P * dt).T, ca.repmat(tsk, 1, N))
-        M = ca.horzcat(res[2][1:, :], last(res[0][:, -1], res[1][:, -1], c, tsk))
+        end, check_end = last(res[0][:, -1], res[1][:, -1], c, N * P * dt, tsk)
+        M = ca.horzcat(res[2][1:, :], end)
         exact = ca.vertcat(*[ca.mmin(M[k, :]) for k in range(4)])
         soft = ca.vertcat(*[_ks_min(M[k, :], KS_RHO[name]) for k, name in enumerate(KS_RHO)])
-        return ca.Function("design_case", [y0, z0, c, tsk], [ca.sum2(res[2][0, :]), exact, soft, res[0], res[1], M])
+        # J on the trapezoid rule over the N P + 1 rows: dt (sum of every row's integrand) - dt/2 (first + last);
+        # the last row (t = duration) holds the last period's force command, as the record does
+        f_first, f_end = res[3][1, 0], check_end[0] + res[3][2, N - 1]
+        J_exact = dt * (ca.sum2(res[3][0, :]) + f_end) - dt / 2 * (f_first + f_end)
+        quiet = ca.fmin(ca.mmin(res[3][3, :]), check_end[1])
+        finite = ca.sum2(res[3][4, :]) + check_end[2]
+        return ca.Function("design_case", [y0, z0, c, tsk], [ca.sum2(res[2][0, :]), exact, soft, res[0], res[1], M,
+                                                             ca.vertcat(J_exact, quiet, finite)])
 
     @staticmethod
     def _adjoint_function(loop, step: ca.Function, last: ca.Function, N: int, name: str, D: int) -> ca.Function:
@@ -460,21 +527,23 @@ class GradientObjective:
         rev, rev_last = step.reverse(D), last.reverse(D)
         ly, lz, dc = ca.MX.sym("ly", loop.ny, D), ca.MX.sym("lz", loop.nz, D), ca.MX.sym("dc", nc, D)
         yk, zk, tk, sig = ca.MX.sym("y", loop.ny), ca.MX.sym("z", loop.nz), ca.MX.sym("t"), ca.MX.sym("sig", N_OUT * D)
-        ck, tsk = ca.MX.sym("c", nc), ca.MX.sym("task", 10)
-        nom = [ca.MX(rev.sparsity_in(5 + i)) for i in range(3)]  # the nominal outputs it asks for: none, in practice
+        ck, tsk = ca.MX.sym("c", nc), ca.MX.sym("task", TASK_SIZE)
+        nom = [ca.MX(rev.sparsity_in(5 + i)) for i in range(4)]  # the nominal outputs it asks for: none, in practice
         if any(n.nnz() for n in nom):  # the derivative reuses a nominal output: give it the real ones
             nom = step(yk, zk, ck, tk, tsk)
-        sens = rev(yk, zk, ck, tk, tsk, *nom, ly, lz, ca.reshape(sig, N_OUT, D))
+        # the stop test and the exact cost are values only: a structurally zero seed
+        sens = rev(yk, zk, ck, tk, tsk, *nom, ly, lz, ca.reshape(sig, N_OUT, D), ca.MX(step.size1_out(3), D))
         back_step = ca.Function(f"{name}_period", [ly, lz, dc, yk, zk, tk, sig, ck, tsk], [sens[0], sens[1], dc + sens[2]])
         sweep = back_step.mapaccum(f"{name}_sweep", N, [0, 1, 2], [0, 1, 2])
 
-        y0, z0, c, task = ca.MX.sym("y0", loop.ny), ca.MX.sym("z0", loop.nz), ca.MX.sym("c", nc), ca.MX.sym("task", 10)
+        y0, z0, c, task = ca.MX.sym("y0", loop.ny), ca.MX.sym("z0", loop.nz), ca.MX.sym("c", nc), ca.MX.sym("task", TASK_SIZE)
         Y, Z = ca.MX.sym("Y", loop.ny, N), ca.MX.sym("Z", loop.nz, N)
         S, s_last = ca.MX.sym("sig", N_OUT * D, N), ca.MX.sym("sig_last", n_w * D)
-        nom_last = [ca.MX(rev_last.sparsity_in(4))]
-        if nom_last[0].nnz():
-            nom_last = [last(Y[:, N - 1], Z[:, N - 1], c, task)]
-        end = rev_last(Y[:, N - 1], Z[:, N - 1], c, task, *nom_last, ca.reshape(s_last, n_w, D))
+        T = N * loop.P * loop.dt
+        nom_last = [ca.MX(rev_last.sparsity_in(5 + i)) for i in range(2)]
+        if any(n.nnz() for n in nom_last):
+            nom_last = last(Y[:, N - 1], Z[:, N - 1], c, T, task)
+        end = rev_last(Y[:, N - 1], Z[:, N - 1], c, T, task, *nom_last, ca.reshape(s_last, n_w, D), ca.MX(last.size1_out(1), D))
         backwards = list(range(N - 1, -1, -1))
         Y_start, Z_start = ca.horzcat(y0, Y[:, :N - 1]), ca.horzcat(z0, Z[:, :N - 1])  # each period's starting state
         t = ca.DM(np.arange(N) * loop.P * loop.dt).T
@@ -483,6 +552,30 @@ class GradientObjective:
         dc_total = ca.densify(res[2][:, (N - 1) * D:])
         return ca.Function(name, [y0, z0, c, task, Y, Z, S, s_last], [dc_total], ["y0", "z0", "c", "task", "Y", "Z", "sig", "sig_last"],
                            ["dc"])
+
+
+def _exact_tracking(O, t, task):
+    """Objective.evaluate's tracking integrand at each column of O (plant steps at times t [s]):
+    w_pos t |R_b - R_d| + w_swing t (|alpha| + |beta|), |.| unsmoothed."""
+    n = O.size2()
+    e = O[OBS.R_b, :] - ca.repmat(task[0:3], 1, n)
+    return task[7] * t * ca.sqrt(ca.sum1(e**2)) + task[8] * t * (ca.fabs(O[OBS.alpha, :]) + ca.fabs(O[OBS.beta, :]))
+
+
+def _exact_effort(F, task):
+    """Objective.evaluate's effort integrand of a held force command F [N]: w_eff |F - hover e_z|^2
+    (hover: the nominal plant's, task[10], as Objective.evaluate takes it)."""
+    return task[9] * ca.sumsqr(F - ca.vertcat(0, 0, task[10]))
+
+
+def _quiet_margin(O, dom, lo, hi):
+    """The stop test of :meth:`toolkit.compiled.loop.CompiledLoop._chunk_c`'s quiet flag as a
+    margin: > 0 when every observation entry lies inside the stop rules' bounds [lo, hi]
+    (:meth:`toolkit.simulation.stops.StopRules.bounds`) and every domain margin exceeds 1e-12,
+    so no stop rule can fire (NaN is passed over by the minima: the finiteness sum tests it)."""
+    n = O.size2()
+    m = ca.fmin(ca.mmin(O - ca.repmat(lo, 1, n)), ca.mmin(ca.repmat(hi, 1, n) - O))
+    return ca.fmin(m, ca.mmin(dom) - 1e-12) if dom.numel() else m
 
 
 def _worst_of(O, S, k_c, f_max):

@@ -137,7 +137,8 @@ def sqp_tune(problem, exact: Callable[[np.ndarray], tuple[float, np.ndarray]], t
     """SLSQP (scipy: an SQP method with a BFGS Hessian, suited to a dozen variables and a few
     dense constraints) on ``problem.values(theta) -> (J, g)`` with g >= 0 and
     ``problem.gradients(theta) -> (dJ, dg)``; every iterate is re-evaluated by ``exact`` (the
-    exact objective on the compiled rollouts) and the best exactly-feasible one is returned
+    exact objective of the compiled rollouts: :meth:`GradientObjective.exact` reads it from the
+    graph's rollouts when no run can stop) and the best exactly-feasible one is returned
     (the least violating one when none is). Each point's values are computed once (scipy asks
     for the cost and the constraints separately), its derivatives once.
 

@@ -83,11 +83,14 @@ def tune(case: str, controller: str, overrides=(), gains=(), method: str | None 
         scale = np.maximum(np.abs(theta0), (hi - lo) / 100)
         phases = 2 if start is None and g0.min() < 0 else 1  # a feasibility phase first from an infeasible start
         with _bar(f"design {controller} (sqp)", phases * spec.max_iter + 2, progress) as show:
-            res = sqp_tune(go, objective.evaluate, theta0, lo, hi, max_iter=spec.max_iter, scale=scale,
+            # each iterate's exact re-check: from the graph's rollouts when they show every case runs to the end
+            # (the exact rollouts' own numbers, to 1e-9), else on the exact rollouts themselves
+            res = sqp_tune(go, go.exact, theta0, lo, hi, max_iter=spec.max_iter, scale=scale,
                            constraint_scale=np.array([CONSTRAINT_SCALE[k] for k in SMOOTH_CONSTRAINTS]), log=log, progress=show)
         runs.append(res)
         log(f"  sqp: {res.iterations} iterations, {res.evaluations} evaluations, {res.gradient_evaluations} gradients, "
-            f"{res.wall_s:.1f} s ({res.message}); best exact re-check: J = {res.cost:.4g}, worst constraint {res.constraints.min():+.3g}")
+            f"{res.wall_s:.1f} s ({res.message}); best exact re-check: J = {res.cost:.4g}, worst constraint {res.constraints.min():+.3g} "
+            f"({go.exact_from_graph} re-checks from the graph's rollouts, {go.exact_rollouts} on the exact rollouts)")
         if not res.feasible:
             log("  no iterate passes the exact re-check: differential evolution from the least violating one")
             method = "de"
