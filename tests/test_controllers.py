@@ -9,7 +9,7 @@ from toolkit.laws import make_controller
 from toolkit.laws.energy import ENERGY_P
 from toolkit.model.design import DesignModel, design_model
 from toolkit.model.kinematics import obs_from_design
-from toolkit.model.layouts import DESIGN
+from toolkit.model.layouts import DESIGN, DESIGN_PARAMS
 from toolkit.model.linearise import closed_loop_linearisation
 from toolkit.simulation.run import system_for
 from toolkit.simulation.scenario import load_scenario
@@ -156,6 +156,42 @@ def test_lqr_closed_loop_linearisation_is_stable():
     eq = ctl.spec.equilibrium(ctl.params, pd)
     A = closed_loop_linearisation(ctl.law, ctl.p, eq.x, eq.z, eq.frozen, design_model(), pd).A
     assert np.all(np.linalg.eigvals(A).real < -0.1)
+
+
+@pytest.mark.parametrize("name", ["proposed", "pid", "lqr"])
+def test_closed_loop_linearisation_equals_central_differences_of_the_closed_loop(name):
+    """A and K_F (the Jacobian Function is built once per law and reused) against central
+    differences of the closed loop evaluated numerically, f(x, law(obs(x), z, p)) and z_dot, at
+    the law's equilibrium and at a seeded state beside it, twice each (the cached Function
+    serves a second controller with other gains): 1e-6 relative to the largest entry."""
+    sc = load_scenario("case1")
+    pd = DesignModel.params_vector(sc.plant)
+    rng = np.random.default_rng(4)
+    for gains in ([], [{"proposed": "controller.k_b=0.8,0.7,0.9", "pid": "pid.k_p=0.7,0.7,1.0", "lqr": "lqr.R=0.3,0.3,0.3"}[name]]):
+        ctl = make_controller(name, load_scenario("case1", gains))
+        eq = ctl.spec.equilibrium(ctl.params, pd)
+        free = [i for i, f in enumerate(eq.frozen) if not f]
+        for shift in (np.zeros(DESIGN.size), 0.05 * rng.standard_normal(DESIGN.size)):
+            x_ref = eq.x + shift
+            lin = closed_loop_linearisation(ctl.law, ctl.p, x_ref, eq.z, eq.frozen, design_model(), pd)
+
+            def closed_loop(w):
+                x, z = w[:DESIGN.size], np.array(eq.z, float)
+                z[free] = w[DESIGN.size:]
+                F, z_dot = (np.asarray(v).ravel() for v in ctl.law(obs_from_design(x, pd[DESIGN_PARAMS.L]), z, ctl.p))
+                return np.concatenate([np.asarray(design_model().f(x, F, pd)).ravel(), z_dot[free]]), F
+
+            w0 = np.concatenate([x_ref, np.asarray(eq.z, float)[free]])
+            A, K = np.zeros_like(lin.A), np.zeros_like(lin.K_F)
+            for j in range(w0.size):
+                h = 1e-6 * max(1.0, abs(w0[j]))
+                up, down = w0.copy(), w0.copy()
+                up[j] += h
+                down[j] -= h
+                (fu, Fu), (fd, Fd) = closed_loop(up), closed_loop(down)
+                A[:, j], K[:, j] = (fu - fd) / (2 * h), (Fu - Fd) / (2 * h)
+            assert np.abs(lin.A - A).max() <= 1e-6 * np.abs(A).max(), (name, np.abs(lin.A - A).max())
+            assert np.abs(lin.K_F - K).max() <= 1e-6 * np.abs(K).max(), (name, np.abs(lin.K_F - K).max())
 
 
 @pytest.mark.parametrize(

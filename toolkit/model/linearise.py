@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
@@ -31,6 +32,21 @@ def design_jacobians(design: DesignModel, x, F, p) -> tuple[np.ndarray, np.ndarr
     jac = ca.Function("design_jacobians", [xs, Fs], [ca.jacobian(f, xs), ca.jacobian(f, Fs)])
     A, B = jac(x, F)
     return np.asarray(A), np.asarray(B)
+
+
+@lru_cache(maxsize=32)
+def _closed_loop_jacobian(law: ca.Function, design: DesignModel, free: tuple[int, ...], nz: int) -> ca.Function:
+    """``(w, p, z_ref, p_design) -> (A, K_F, F, rhs)`` of :func:`closed_loop_linearisation` for one
+    law and pattern of evolving internal states, built once (a tuning's stability constraint
+    asks for it at every gain it tries; building the graph and its Jacobian each time cost about
+    ten times the evaluation)."""
+    x, zf = ca.SX.sym("x", DESIGN.size), ca.SX.sym("z_free", len(free))
+    p, zr, pd = ca.SX.sym("p", law.size1_in(2)), ca.SX.sym("z_ref", nz), ca.SX.sym("p_design", DESIGN_PARAMS.size)
+    z = ca.vertcat(*[zf[free.index(i)] if i in free else zr[i] for i in range(nz)]) if nz else ca.SX(0, 1)
+    F, z_dot = law(obs_from_design(x, pd[DESIGN_PARAMS.L]), z, p)
+    w = ca.vertcat(x, zf)
+    rhs = ca.vertcat(design.f(x, F, pd), *[z_dot[i] for i in free])
+    return ca.Function("closed_loop_jacobian", [w, p, zr, pd], [ca.jacobian(rhs, w), ca.jacobian(F, w), F, rhs])
 
 
 @dataclass(frozen=True)
@@ -67,15 +83,8 @@ def closed_loop_linearisation(law: ca.Function, p: np.ndarray, x_ref: np.ndarray
     :data:`toolkit.model.layouts.DESIGN_PARAMS`) linearised at (x*, z*); ``frozen[i]`` holds z_i at z*."""
     z_ref = np.asarray(z_ref, dtype=float)
     free = tuple(i for i, f in enumerate(frozen) if not f)
-    x, zf = ca.SX.sym("x", DESIGN.size), ca.SX.sym("z_free", len(free))
-    z = ca.SX(ca.DM(z_ref)) if z_ref.size else ca.SX(0, 1)
-    for k, i in enumerate(free):
-        z[i] = zf[k]
-    F, z_dot = law(obs_from_design(x, p_design[DESIGN_PARAMS.L]), z, ca.DM(p))
-    w = ca.vertcat(x, zf)
-    rhs = ca.vertcat(design.f(x, F, p_design), *[z_dot[i] for i in free])
-    jac = ca.Function("closed_loop_jacobian", [w], [ca.jacobian(rhs, w), ca.jacobian(F, w), F, rhs])
+    jac = _closed_loop_jacobian(law, design, free, z_ref.size)
     w_ref = np.concatenate([np.asarray(x_ref, float), z_ref[list(free)]])
-    A, KF, F_ref, f_ref = (np.asarray(v) for v in jac(w_ref))
+    A, KF, F_ref, f_ref = (np.asarray(v) for v in jac(w_ref, np.asarray(p, float), z_ref, np.asarray(p_design, float)))
     return ClosedLoopLinearisation(A=A, K_F=KF, x_ref=np.asarray(x_ref, float), z_ref=z_ref, free=free, F_ref=F_ref.ravel(),
                                    residual=float(np.abs(f_ref).max()) if f_ref.size else 0.0)
