@@ -167,6 +167,7 @@ class GradientObjective:
         self._last: tuple[bytes, np.ndarray, list] | None = None
         self.evaluations = self.gradient_evaluations = 0
         self.exact_from_graph = self.exact_rollouts = 0
+        self._stability_at: tuple[bytes, float] | None = None  # the last theta's stability margin
 
     # -- the controller's part: c_k(theta) -----------------------------------------------------------
     def constants(self, theta: np.ndarray) -> np.ndarray:
@@ -398,11 +399,15 @@ class GradientObjective:
     def stability(self, theta: np.ndarray) -> float:
         """-max Re(physical closed-loop eigenvalues) - stability_margin, worst over the cases'
         scenarios (exactly as :meth:`Objective.evaluate`: the law for the nominal plant)."""
+        key = np.asarray(theta, float).tobytes()
+        if self._stability_at is not None and self._stability_at[0] == key:  # values() and exact() at one iterate
+            return self._stability_at[1]
         worst = math.inf
         for sc0 in self._scenarios():
             sc = self.objective.scenario_at(sc0, theta)
             worst = min(worst, -closed_loop_abscissa(make_controller(self.spec.controller, sc), system_for(sc)))
-        return worst - self.spec.constraints["stability_margin"]
+        self._stability_at = (key, worst - self.spec.constraints["stability_margin"])
+        return self._stability_at[1]
 
     def stability_gradient(self, theta: np.ndarray) -> np.ndarray:
         """Forward differences of :meth:`stability` over the law's gains (the attitude gains,
