@@ -386,7 +386,7 @@ def connect(scheduler: str | None, n_workers: int = 2):
     An unreachable address fails within 10 s, naming the address. The local workers start with
     SIGINT ignored: Ctrl-C stops the campaign here, and this process shuts them down (no worker
     prints a traceback)."""
-    import dask
+    import dask  # start-up: as the line below (Dask is about 1 s to import)
     from dask.distributed import Client, LocalCluster  # start-up: about 1 s to import, and serial campaigns never need it
 
     check_scheduler(scheduler)
