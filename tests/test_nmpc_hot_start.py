@@ -82,6 +82,7 @@ def test_hot_and_warm_started_answers_agree_along_a_closed_loop(monkeypatch):
     time: every real-time QP solved both ways from one guess. Both pass the compiled re-check to
     1e-9 (HPIPM's tolerance is 1e-10 on each residual) and their steps agree to 1e-5 (measured
     over 30 s: 2.1e-7 at most, median 5e-16); the hot start needs one iteration on most steps."""
+    monkeypatch.setattr(ocp_sqp, "QP_LQ_SHORTCUT", False)  # HPIPM on every step (else on 1 % of them)
     both = _BothWays(monkeypatch)
     sc = load_scenario("case3", ["duration_s=12"])
     traj = run_scenario(sc, make_nmpc(sc), system_for(sc))
@@ -131,6 +132,7 @@ def test_a_failed_hot_start_of_the_tight_qp_is_solved_again_cold(monkeypatch):
     """The converged reference: the first hot-started tight QP is made to fail (HPIPM's status
     replaced by MAX_ITER); the step is solved again cold and the call is SOLVED with the plan
     an unpatched controller gives from the same state to 1e-9."""
+    monkeypatch.setattr(ocp_sqp, "QP_LQ_SHORTCUT", False)  # HPIPM's own retries (no QP answered without it)
     sc = load_scenario("case1")
     x = np.zeros(DESIGN.size)
     x[0], x[DESIGN.R_b_dot.start] = 1.0, 0.5
@@ -164,6 +166,7 @@ def test_a_failed_hot_start_of_the_tight_qp_is_solved_again_cold(monkeypatch):
 
 def test_a_failed_hot_start_of_the_real_time_qp_falls_back_to_the_tight_qp_cold(monkeypatch):
     """As before the hot start: the real-time QP failing is solved again by the tight QP, cold."""
+    monkeypatch.setattr(ocp_sqp, "QP_LQ_SHORTCUT", False)  # HPIPM's own retries (no QP answered without it)
     sc = load_scenario("case1")
     ctl = make_nmpc(sc)
     x = np.zeros(DESIGN.size)

@@ -52,12 +52,14 @@ class _PhaseRecorder:
         self.ctl, self.name, self.signal_names = ctl, ctl.name, ctl.signal_names
         self.phases: list[dict[str, float]] = []
         self.qp_iterations: list[int] = []
+        self.shortcuts: list[int] = []  # QPs a step answered by the LQ shortcut (no HPIPM call)
         self.cpu_s: list[float] = []
 
     def reset(self) -> None:
         self.ctl.reset()
         self.phases.clear()
         self.qp_iterations.clear()
+        self.shortcuts.clear()
         self.cpu_s.clear()
 
     def track(self, t, r):
@@ -69,6 +71,7 @@ class _PhaseRecorder:
         self.cpu_s.append(time.thread_time() - c0)
         self.phases.append(dict(self.ctl.solver.phases))
         self.qp_iterations.append(int(self.ctl.solver.qp_iterations))
+        self.shortcuts.append(int(getattr(self.ctl.solver, "shortcuts", 0)))
         return F
 
     def signals(self):
@@ -101,6 +104,10 @@ def _stats(traj, every: int, rec: _PhaseRecorder) -> dict[str, object]:
         # the QP solver's own iterations a step (HPIPM's interior point; 0 where not reported)
         "qp_iterations_median": float(np.median(qp_iterations[1:])) if len(qp_iterations) > 1 else 0.0,
         "qp_iterations_p95": float(np.percentile(qp_iterations[1:], 95)) if len(qp_iterations) > 1 else 0.0,
+        # steps (after the first) whose QPs were all answered by the LQ shortcut, no HPIPM call
+        # (toolkit.laws.nmpc.ocp_sqp.OcpSqp._shortcut): the QP had no active inequality
+        "lq_shortcut_fraction": (float(np.mean([s >= max(i, 1) for s, i in zip(rec.shortcuts[1:], it[1:])]))
+                                 if len(rec.shortcuts) > 1 else 0.0),
         # CPU time of the controller call (this thread's): what a shared machine's load does not add
         "cpu_median_ms": float(np.median(cpu) * 1e3) if cpu.size else 0.0,
         "cpu_p95_ms": float(np.percentile(cpu, 95) * 1e3) if cpu.size else 0.0,
@@ -180,7 +187,8 @@ def main(args) -> int:
     for path, label in labels.items():
         b = res[f"nmpc_{path}_breakdown_us"]
         print(f"    {label:<26} " + "  ".join(f"{k} {v:.0f}" for k, v in b.items())
-              + f"  (QP iterations median {res[f'nmpc_{path}_qp_iterations_median']:.0f})")
+              + f"  (QP iterations median {res[f'nmpc_{path}_qp_iterations_median']:.0f}, "
+              f"LQ shortcut on {res[f'nmpc_{path}_lq_shortcut_fraction'] * 100:.1f} % of steps)")
     print(f"  one-off build + compile {res['nmpc_compile_s']:.2f} s; cached start {res['nmpc_cached_start_s']:.2f} s "
           f"(second build from the cache: {res['nmpc_second_build_cached']})")
     print(f"  RTI vs reference, max position gap {res['nmpc_rti_vs_reference_max_position_gap_m'] * 100:.2f} cm "

@@ -196,6 +196,36 @@ class OcpQp:
         lib.d_ocp_qp_ipm_ws_create(self.dim, self.arg, self.ws, self._ws_mem)
         self.set_warm_start(self._warm_start)
 
+    def solution_vector(self, field: str) -> tuple[np.ndarray, np.ndarray]:
+        """(v, start): HPIPM's solution field ``field`` ("lam" or "t": the inequalities'
+        multipliers or slacks, per stage [lb, lg, ub, ug, ls, us] as HPIPM orders them) in place,
+        stage k's block at ``v[start[k]:start[k] + 2 nb_k + 2 ng_k + 2 ns_k]``; a write changes
+        what the next warm start reads. HPIPM has no setter for t (``d_ocp_qp_sol_set_all``
+        writes the multipliers, not t), so this reads ``struct d_ocp_qp_sol`` (dim, ux, pi, lam, t,
+        ...) and BLASFEO's ``struct blasfeo_dvec`` (mem, pa, m, ...; 24 or 32 bytes, by BLASFEO's
+        target) and checks what it read: every stage's size m, and every block inside the
+        solution's memory. The view stays valid across :meth:`reset` (created again in place)."""
+        fields = {"lam": 3, "t": 4}
+        ptr = ctypes.c_void_p.from_address(ctypes.addressof(self.sol) + 8 * fields[field]).value
+        d = self.dims
+        want = [2 * int(d["nbx"][k] + d["nbu"][k]) + 2 * int(d["ng"][k]) + 2 * int(d["ns"][k]) for k in range(self.N + 1)]
+        for stride in (32, 24):
+            got = [ctypes.c_int.from_address(ptr + k * stride + 16).value for k in range(self.N + 1)]
+            if got == want:
+                break
+        else:
+            raise QuadloadError(f"HPIPM's solution layout is not the one expected: stage sizes of {field!r} unreadable")
+        pa = np.array([ctypes.c_void_p.from_address(ptr + k * stride + 8).value for k in range(self.N + 1)])
+        mem = self._sol_owner._sol_mem
+        lo, hi = ctypes.addressof(mem), ctypes.addressof(mem) + ctypes.sizeof(mem)
+        base = int(pa.min())
+        if base < lo or any(int(a) + 8 * m > hi for a, m in zip(pa, want)) or any((int(a) - base) % 8 for a in pa):
+            raise QuadloadError(f"HPIPM's solution layout is not the one expected: {field!r} outside its memory")
+        n = (int(max(int(a) + 8 * m for a, m in zip(pa, want))) - base) // 8
+        # from_buffer: the view holds a reference to HPIPM's memory (kept alive while it is used)
+        view = np.ctypeslib.as_array((ctypes.c_double * n).from_buffer(mem, base - lo))
+        return view, (pa - base) // 8
+
     def damaged_guards(self) -> list[str]:
         """The HPIPM blocks whose guard bytes changed (built with ``guard`` > 0): a write outside
         the memory HPIPM was given."""

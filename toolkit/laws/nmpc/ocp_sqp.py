@@ -11,7 +11,7 @@ import numpy as np
 
 from toolkit.buffers import bind
 from toolkit.laws.nmpc import hpipm
-from toolkit.laws.nmpc.problem import BOXED, CHECK_INPUTS, F_Z, N_INPUT_ROWS, NmpcProblem
+from toolkit.laws.nmpc.problem import BOXED, CHECK_INPUTS, F_Z, LQ_INPUTS, N_INPUT_ROWS, NmpcProblem
 from toolkit.laws.nmpc.sqp import CHECK_TOL, SqpSolver
 from toolkit.model.layouts import DESIGN
 
@@ -34,6 +34,12 @@ QP_SETTINGS = {True: (hpipm.Mode.ROBUST, 1e-10, 100), False: (hpipm.Mode.SPEED, 
 # tight QP as before). docs/nmpc-speed.md has the measurements.
 QP_WARM_START = 3
 QP_HOT_START_FLOOR = 1e-9  # HPIPM's lam0_min and t0_min (its own default, set here so it is stated)
+# Before HPIPM, every QP is first solved without its inequalities (OcpSqp._shortcut): on 30 s of
+# Cases 1, 2 and 3 (multibody plant) 99.2 %, 97.2 % and 99.2 % of the real-time QPs have no active
+# inequality and are answered so, without an interior-point iteration; the answers differ from
+# HPIPM's by what its leftover multipliers (mu > 0) move, 2.4e-7 at most (docs/nmpc-speed.md).
+# False: HPIPM on every QP (as before; the tests of HPIPM's own hot start use it).
+QP_LQ_SHORTCUT = True
 QP_GUARD_BYTES = 0  # > 0: guard bytes around HPIPM's blocks (tests check HPIPM writes only its own memory)
 
 
@@ -148,6 +154,26 @@ class OcpSqp(SqpSolver):
         # which set_solution() does not write, so they must be the last QP's (whichever solved it)
         self.tight = self._qp(per_stage, *QP_SETTINGS[True])
         self.fast = self._qp(per_stage, *QP_SETTINGS[False], solution=self.tight) if real_time else self.tight
+        # the LQ shortcut: the QP without its inequalities, solved exactly (compiled Riccati
+        # recursion); it writes its answer into dw, its dynamics' multipliers and every
+        # inequality's margin t (F_z, input rows, box lower and upper sides) aside
+        self._lq_pi, self._lq_t, self._lq_margin = np.zeros(nx * N), np.zeros(N * (1 + ng + 2 * nb)), np.zeros(1)
+        lq_in = {"A": self.A, "B": self.B, "b": self.b, "Q": self.Q, "R": self.R, "grad": self.grad, "D": self.D,
+                 "ug": self.ug, "lbu": self.lbu, "lbx": self.lbx, "ubx": self.ubx}
+        self._lq = bind(pb.lq, [lq_in[k] for k in LQ_INPUTS], [self.dw, self._lq_pi, self._lq_t, self._lq_margin], self._keep)
+        # where those margins go in HPIPM's slacks t (per stage [lb, lg, ub, ug, ls, us]; the
+        # masked sides, lg and F_z's ub, are left as HPIPM holds them): a hot start after a
+        # shortcut step starts from this step's t, as after a step HPIPM solved
+        self._t_hpipm, t0 = self.tight.solution_vector("t")
+        self._t_dst = np.concatenate([
+            t0[:N],  # F_z >= lbu: the first lower box of stages 0..N-1
+            [t0[k] + 2 * nbk[k] + ng + i for k in range(N) for i in range(ng)],  # D dF <= ug
+            [t0[k] + self.nbu[k] + j for k in range(1, N + 1) for j in range(nb)],  # lbx <= y
+            [t0[k] + nbk[k] + self.ng[k] + self.nbu[k] + j for k in range(1, N + 1) for j in range(nb)]])  # y <= ubx
+        # the slacks' own bounds sl, su >= 0 (soft): active at sl = su = 0, t = 0
+        self._t_slack = np.array([t0[k] + 2 * (nbk[k] + self.ng[k]) + j for k in range(1, N + 1) for j in range(2 * self.ns[k])],
+                                 dtype=np.intp)
+        self._lq_duals = False  # the multiplier arrays hold a shortcut's (zero inequality multipliers)
 
     def _qp(self, per_stage: dict, mode: hpipm.Mode, tol: float, iter_max: int, solution: hpipm.OcpQp | None = None) -> hpipm.OcpQp:
         N = self.problem.N
@@ -178,15 +204,64 @@ class OcpSqp(SqpSolver):
         self._tick("linearise", t0)
 
     def step(self, tight: bool) -> bool:
-        """Solve the QP (the fast configuration on the real-time path, and the tight one again,
-        cold, if that fails; the tight one hot-started and failing: the tight one cold) and take
-        the step; False if no answer passed the re-check."""
+        """Solve the QP (first without its inequalities: :meth:`_shortcut`; then HPIPM: the fast
+        configuration on the real-time path, and the tight one again, cold, if that fails; the
+        tight one hot-started and failing: the tight one cold) and take the step; False if no
+        answer passed the re-check."""
+        if QP_LQ_SHORTCUT and self._shortcut(tight):
+            return True
         warm = self._warm
         if self._solve(self.tight if tight else self.fast, tight):
             return True
         if tight:  # a failed solve leaves self._warm False: the second try is cold
             return warm and self._solve(self.tight, True)
         return self.fast is not self.tight and self._solve(self.tight, False)
+
+    def _shortcut(self, tight: bool) -> bool:
+        """The QP's answer without HPIPM when no inequality is active: the equality-constrained
+        LQ problem (same cost, dynamics, dx_0 = 0) solved exactly; if every inequality holds
+        strictly at its solution (margin > 0), that solution with zero inequality multipliers,
+        zero slacks and the slack bounds' multipliers at the L1 weight (lam_ls = zl - lam_lb)
+        satisfies the QP's KKT conditions, so it is the QP's optimum (the QP is convex). Taken
+        only if it also passes the compiled re-check; else (or when an inequality is active)
+        HPIPM solves the QP from the guess it would have had (the multipliers are only written
+        once the answer is accepted)."""
+        t = time.perf_counter()
+        self._lq()
+        t = self._tick("lq", t)
+        # `not >`: a NaN margin is no shortcut
+        if not self._lq_margin[0] > 0.0 or not math.isfinite(float(self.dw.sum() + self._lq_pi.sum())):
+            return False
+        # what HPIPM's guess would be, put back if the re-check refuses (the inequality part is
+        # already the shortcut's zeros when the last QP was answered by a shortcut too)
+        saved = self._duals()[:1] if self._lq_duals else self._duals()
+        saved = [(a, a.copy()) for a in saved]
+        self.pi[:] = self._lq_pi
+        if not self._lq_duals:
+            for a in self._duals()[1:]:
+                a[:] = 0.0
+            if self.problem.soft:
+                self.lam_ls[:] = self.problem.soft_weight
+                self.lam_us[:] = self.problem.soft_weight
+        self._check_qp()
+        self.qp_violation = float(self._qp_res.max())
+        self._tick("recheck", t)
+        if not self.qp_violation <= CHECK_TOL[tight]:
+            for a, v in saved:
+                a[:] = v
+            return False
+        self._lq_duals = True
+        self.shortcuts += 1
+        # HPIPM's t: this answer's margins (a later hot start reads them; see __init__)
+        self._t_hpipm[self._t_dst] = self._lq_t
+        self._t_hpipm[self._t_slack] = 0.0
+        self._warm = True
+        self.w += self.step_scale(tight, self.dw) * self.dw
+        return True
+
+    def _duals(self) -> list[np.ndarray]:
+        """What a shortcut writes of the solution besides dw: pi, then the inequality multipliers and slacks."""
+        return [self.pi, self.lam_lb, self.lam_ub, self.lam_lg, self.lam_ug, self.lam_ls, self.lam_us, self.sl, self.su]
 
     def _solve(self, qp: hpipm.OcpQp, tight: bool) -> bool:
         t = time.perf_counter()
@@ -203,6 +278,7 @@ class OcpSqp(SqpSolver):
         t = self._tick("qp_solve", t)
         self.qp_iterations += its
         qp.get_all()
+        self._lq_duals = False
         t = self._tick("qp_get", t)
         dw = self.dw
         self._warm = False
@@ -227,8 +303,9 @@ class OcpSqp(SqpSolver):
         for qp in {id(q): q for q in (self.tight, self.fast)}.values():
             qp.reset()
         for a in (self.w, self.dw, self.sl, self.su, self.pi, self.lam_lb, self.lam_ub, self.lam_lg, self.lam_ug,
-                  self.lam_ls, self.lam_us, self._qp_res, self._nlp_res):
+                  self.lam_ls, self.lam_us, self._qp_res, self._nlp_res, self._lq_pi, self._lq_t, self._lq_margin):
             a[:] = 0.0
+        self._lq_duals = False
 
     def residuals(self) -> tuple[float, float]:
         """(primal, dual) KKT residuals of the NLP at self.w (needs linearise()), with the last QP's

@@ -182,6 +182,109 @@ def qp_check_function(N: int, name: str) -> ca.Function:
     return ca.Function(name, [v[k] for k in CHECK_INPUTS], out, list(CHECK_INPUTS), ["primal", "dual"])
 
 
+LQ_INPUTS = ("A", "B", "b", "Q", "R", "grad", "D", "ug", "lbu", "lbx", "ubx")
+
+
+def _chol_solve(H: ca.SX, rhs: ca.SX) -> ca.SX:
+    """H^-1 rhs for a small symmetric positive definite H (SX): Cholesky H = L L^T written out,
+    then the two triangular solves (no pivoting needed: H = R + B^T P B is positive definite)."""
+    n = H.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            s = H[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), ca.SX(0))
+            L[i][j] = ca.sqrt(s) if i == j else s / L[j][j]
+    y = [None] * n
+    for i in range(n):  # L y = rhs
+        y[i] = (rhs[i, :] - sum((L[i][k] * y[k] for k in range(i)), ca.SX.zeros(1, rhs.shape[1]))) / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):  # L^T x = y
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), ca.SX.zeros(1, rhs.shape[1]))) / L[i][i]
+    return ca.vertcat(*x)
+
+
+def _lq_stage_backward(first: bool) -> ca.Function:
+    """One backward Riccati step (SX) of the equality-constrained LQ problem: from the cost-to-go
+    1/2 x^T P x + p^T x of node k+1 to stage k's feedback u_k = K x_k + kff and node k's cost-to-go
+    (``first``: stage 0, which has no state: only kff)."""
+    nx, nu = DESIGN.size, 3
+    P, p, A, B, b = (ca.SX.sym(n, m) for n, m in (("P", nx * nx), ("p", nx), ("A", nx * nx), ("B", nx * nu), ("b", nx)))
+    Q, R, q, r = (ca.SX.sym(n, m) for n, m in (("Q", nx * nx), ("R", nu * nu), ("q", nx), ("r", nu)))
+    Pm, Bm, Rm = ca.reshape(P, nx, nx), ca.reshape(B, nx, nu), ca.reshape(R, nu, nu)
+    PB = ca.mtimes(Pm, Bm)
+    Huu = Rm + ca.mtimes(Bm.T, PB)
+    Huu = (Huu + Huu.T) / 2
+    Pb_p = ca.mtimes(Pm, b) + p  # the cost-to-go's gradient at x_{k+1} = b
+    hu = r + ca.mtimes(Bm.T, Pb_p)
+    if first:
+        kff = -_chol_solve(Huu, hu)
+        return ca.Function("nmpc_lq_back0", [P, p, B, b, R, r], [kff])
+    Am = ca.reshape(A, nx, nx)
+    Hux = ca.mtimes(PB.T, Am)
+    Kk = -_chol_solve(Huu, ca.horzcat(Hux, hu))
+    K, kff = Kk[:, :nx], Kk[:, nx]
+    Pn = ca.reshape(Q, nx, nx) + ca.mtimes(Am.T, ca.mtimes(Pm, Am)) + ca.mtimes(Hux.T, K)
+    Pn = (Pn + Pn.T) / 2
+    pn = q + ca.mtimes(Am.T, Pb_p) + ca.mtimes(Hux.T, kff)
+    return ca.Function("nmpc_lq_back", [P, p, A, B, b, Q, R, q, r], [ca.vec(Pn), pn, ca.vec(K), kff])
+
+
+def _lq_stage_forward() -> ca.Function:
+    """One forward step (SX): u_k = K x_k + kff, x_{k+1} = A x_k + B u_k + b and the dynamics'
+    multiplier pi_k = P_{k+1} x_{k+1} + p_{k+1} (the cost-to-go's gradient at x_{k+1})."""
+    nx, nu = DESIGN.size, 3
+    x, K, kff, A, B, b, P, p = (ca.SX.sym(n, m) for n, m in (("x", nx), ("K", nu * nx), ("kff", nu), ("A", nx * nx),
+                                                            ("B", nx * nu), ("b", nx), ("P", nx * nx), ("p", nx)))
+    u = ca.mtimes(ca.reshape(K, nu, nx), x) + kff
+    x1 = ca.mtimes(ca.reshape(A, nx, nx), x) + ca.mtimes(ca.reshape(B, nx, nu), u) + b
+    pi = ca.mtimes(ca.reshape(P, nx, nx), x1) + p
+    return ca.Function("nmpc_lq_fwd", [x, K, kff, A, B, b, P, p], [u, x1, pi])
+
+
+def lq_function(N: int, name: str) -> ca.Function:
+    """``name(A, B, b, Q, R, grad, D, ug, lbu, lbx, ubx) -> (dw, pi, t, margin)``: the real-time
+    QP (the layout of :class:`toolkit.laws.nmpc.ocp_sqp.OcpSqp`, delta form) without its
+    inequalities, solved exactly by a Riccati recursion: min sum 1/2 dw^T H dw + grad^T dw s.t. the
+    linearised dynamics, dx_0 = 0. ``dw``: its solution in w's order; ``pi`` (10 N): the dynamics'
+    multipliers in HPIPM's sign (stationarity: H dw + grad - J_dyn^T pi = 0); ``t`` (20 N): every
+    inequality's margin at dw, >= 0 where it holds: F_z - lbu (N), ug - D dF (9 N), y - lbx (5 N),
+    ubx - y (5 N; y the boxed states of nodes 1..N, units of each constraint); ``margin``: min(t).
+    When margin > 0 every inequality is inactive, so (dw, pi) with zero inequality multipliers
+    (and zero slacks, slack-bound multipliers at their L1 weights) is the QP's KKT point.
+    Per-stage SX Functions called along the horizon (MX): the C stays small."""
+    nx, nu, nb, ng, ns = DESIGN.size, 3, BOXED.size, N_INPUT_ROWS, STAGE.size
+    nw = N * ns + nx
+    sizes = {"A": nx * nx * (N - 1), "B": nx * nu * N, "b": nx * N, "Q": nx * nx * N, "R": nu * nu * N, "grad": nw,
+             "D": ng * nu * N, "ug": ng * N, "lbu": N, "lbx": nb * N, "ubx": nb * N}
+    v = {k: ca.MX.sym(k, sizes[k]) for k in LQ_INPUTS}
+    blk = lambda name, size, k: v[name][k * size:(k + 1) * size]  # noqa: E731 (stage k's block)
+    A = lambda k: blk("A", nx * nx, k - 1)  # noqa: E731 (A_k, k = 1..N-1)
+    B, b, R = (lambda k, n=n, s=s: blk(n, s, k) for n, s in (("B", nx * nu), ("b", nx), ("R", nu * nu)))
+    Q = lambda k: blk("Q", nx * nx, k - 1)  # noqa: E731 (Q_k, k = 1..N)
+    q = lambda k: v["grad"][k * ns:k * ns + nx] if k < N else v["grad"][N * ns:]  # noqa: E731
+    r = lambda k: v["grad"][k * ns + nx:(k + 1) * ns]  # noqa: E731
+    back, back0, fwd = _lq_stage_backward(False), _lq_stage_backward(True), _lq_stage_forward()
+    P, p = [None] * (N + 1), [None] * (N + 1)
+    K, kff = [None] * N, [None] * N
+    P[N], p[N] = Q(N), q(N)
+    for k in range(N - 1, 0, -1):
+        P[k], p[k], K[k], kff[k] = back(P[k + 1], p[k + 1], A(k), B(k), b(k), Q(k), R(k), q(k), r(k))
+    kff[0] = back0(P[1], p[1], B(0), b(0), R(0), r(0))
+    u, xs, pis = [kff[0]], [], []
+    x = ca.mtimes(ca.reshape(B(0), nx, nu), kff[0]) + b(0)
+    pis.append(ca.mtimes(ca.reshape(P[1], nx, nx), x) + p[1])
+    xs.append(x)
+    for k in range(1, N):
+        uk, x, pik = fwd(x, K[k], kff[k], A(k), B(k), b(k), P[k + 1], p[k + 1])
+        u.append(uk), xs.append(x), pis.append(pik)
+    dw = ca.vertcat(ca.MX.zeros(nx), u[0], *[ca.vertcat(xs[k - 1], u[k]) for k in range(1, N)], xs[N - 1])  # dx_0 = 0
+    U, Y = ca.horzcat(*u), ca.horzcat(*xs)[:nb, :]
+    Dg = ca.vertcat(*[ca.mtimes(ca.reshape(blk("D", ng * nu, k), ng, nu), u[k]) for k in range(N)])
+    t = ca.vertcat(ca.vec(U[F_Z, :]) - v["lbu"], v["ug"] - Dg, ca.vec(Y) - v["lbx"], v["ubx"] - ca.vec(Y))
+    return ca.Function(name, [v[k] for k in LQ_INPUTS], [dw, ca.vertcat(*pis), t, ca.mmin(t)], list(LQ_INPUTS),
+                       ["dw", "pi", "t", "margin"])
+
+
 def rk4_function(design: DesignModel, rk4_steps: int) -> ca.Function:
     """x_{k+1} = Phi(x_k, F_k, h) (the rows' gap part) for rollouts and shifts."""
     x, F, h, p = ca.SX.sym("x", DESIGN.size), ca.SX.sym("F", 3), ca.SX.sym("h"), ca.SX.sym("p", DESIGN_PARAMS.size)
@@ -245,13 +348,14 @@ class NmpcProblem:
         self.qp_data_mx = qp_data_function(self.stage, N, name)
         self.ocp_data_mx = ocp_data_function(self.stage, N, f"nmpc_ocp_data_N{N}_rk{s.rk4_steps}")
         self.qp_check_mx = qp_check_function(N, f"nmpc_qp_check_N{N}")
+        self.lq_mx = lq_function(N, f"nmpc_lq_N{N}")
         if s.compile:
-            (self.qp_data, self.ocp_data, self.qp_check), self.compile_info = compile_cached(
-                [self.qp_data_mx, self.ocp_data_mx, self.qp_check_mx], name, compiler=compiler, directory=cache)
+            (self.qp_data, self.ocp_data, self.qp_check, self.lq), self.compile_info = compile_cached(
+                [self.qp_data_mx, self.ocp_data_mx, self.qp_check_mx, self.lq_mx], name, compiler=compiler, directory=cache)
         else:
             t0 = time.perf_counter()
             self.qp_data, self.ocp_data = self.qp_data_mx.expand(), self.ocp_data_mx.expand()
-            self.qp_check = self.qp_check_mx.expand()
+            self.qp_check, self.lq = self.qp_check_mx.expand(), self.lq_mx.expand()
             self.compile_info = Artifact(None, "", name, 0.0, time.perf_counter() - t0, False, "nmpc.compile = false")
         self.rk4 = rk4_function(design, s.rk4_steps)
         self.J_sparsity = self.qp_data_mx.sparsity_out(1)

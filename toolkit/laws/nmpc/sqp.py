@@ -35,7 +35,8 @@ class Fallback(enum.IntEnum):
 CHECK_TOL = {True: 1e-7, False: 1e-4}
 # where a step's time goes (wall clock [s], summed over its SQP iterations; ``shift`` is the
 # controller's warm start): the bench's breakdown
-PHASES = ("shift", "linearise", "qp_set", "qp_solve", "qp_get", "recheck")
+# (``lq``: the direct HPIPM path's inequality-free LQ solve, :meth:`.ocp_sqp.OcpSqp._shortcut`)
+PHASES = ("shift", "linearise", "lq", "qp_set", "qp_solve", "qp_get", "recheck")
 SOFT_CURVATURE = 1e-6  # the sparse path's quadratic weight on its slacks [cost per m^2 or rad^2]
 
 
@@ -56,6 +57,7 @@ class SqpSolver:
         self.real_time = real_time
         self.iterations = 0
         self.qp_iterations = 0  # the QP solver's own iterations, summed over the step's SQP iterations
+        self.shortcuts = 0  # the step's QPs answered by the LQ solve without the QP solver (OcpSqp)
         self.kkt = (math.inf, math.inf)
         self.qp_violation = 0.0
         self.phases = dict.fromkeys(PHASES, 0.0)
@@ -69,7 +71,7 @@ class SqpSolver:
         """SQP iterations from self.w with x_0 = x_meas. ``tol`` None: one real-time iteration
         (fast QP); else up to ``max_iter`` iterations (tight QP) until the KKT residuals <= tol."""
         self.fix_initial_state(x_meas)
-        self.iterations = self.qp_iterations = 0
+        self.iterations = self.qp_iterations = self.shortcuts = 0
         for k in PHASES[1:]:
             self.phases[k] = 0.0
         if tol is None:
@@ -103,7 +105,7 @@ class SqpSolver:
     def reset(self) -> None:
         """The solver as built (the controller's reset): no warm start, counters cleared."""
         self.restart()
-        self.iterations = self.qp_iterations = 0
+        self.iterations = self.qp_iterations = self.shortcuts = 0
         self.kkt = (math.inf, math.inf)
         self.qp_violation = 0.0
         self.phases = dict.fromkeys(PHASES, 0.0)
