@@ -203,10 +203,11 @@ def _chol_solve(H: ca.SX, rhs: ca.SX) -> ca.SX:
     return ca.vertcat(*x)
 
 
-def _lq_stage_backward(first: bool) -> ca.Function:
+def _lq_stage_backward(first: bool, A_pattern: ca.Sparsity) -> ca.Function:
     """One backward Riccati step (SX) of the equality-constrained LQ problem: from the cost-to-go
     1/2 x^T P x + p^T x of node k+1 to stage k's feedback u_k = K x_k + kff and node k's cost-to-go
-    (``first``: stage 0, which has no state: only kff)."""
+    (``first``: stage 0, which has no state: only kff). A's entries outside ``A_pattern`` (the
+    stage Jacobian's structural zeros: 51 of 100) are left out of the products."""
     nx, nu = DESIGN.size, 3
     P, p, A, B, b = (ca.SX.sym(n, m) for n, m in (("P", nx * nx), ("p", nx), ("A", nx * nx), ("B", nx * nu), ("b", nx)))
     Q, R, q, r = (ca.SX.sym(n, m) for n, m in (("Q", nx * nx), ("R", nu * nu), ("q", nx), ("r", nu)))
@@ -219,7 +220,7 @@ def _lq_stage_backward(first: bool) -> ca.Function:
     if first:
         kff = -_chol_solve(Huu, hu)
         return ca.Function("nmpc_lq_back0", [P, p, B, b, R, r], [kff])
-    Am = ca.reshape(A, nx, nx)
+    Am = ca.project(ca.reshape(A, nx, nx), A_pattern)
     Hux = ca.mtimes(PB.T, Am)
     Kk = -_chol_solve(Huu, ca.horzcat(Hux, hu))
     K, kff = Kk[:, :nx], Kk[:, nx]
@@ -229,19 +230,19 @@ def _lq_stage_backward(first: bool) -> ca.Function:
     return ca.Function("nmpc_lq_back", [P, p, A, B, b, Q, R, q, r], [ca.vec(Pn), pn, ca.vec(K), kff])
 
 
-def _lq_stage_forward() -> ca.Function:
+def _lq_stage_forward(A_pattern: ca.Sparsity) -> ca.Function:
     """One forward step (SX): u_k = K x_k + kff, x_{k+1} = A x_k + B u_k + b and the dynamics'
     multiplier pi_k = P_{k+1} x_{k+1} + p_{k+1} (the cost-to-go's gradient at x_{k+1})."""
     nx, nu = DESIGN.size, 3
     x, K, kff, A, B, b, P, p = (ca.SX.sym(n, m) for n, m in (("x", nx), ("K", nu * nx), ("kff", nu), ("A", nx * nx),
                                                             ("B", nx * nu), ("b", nx), ("P", nx * nx), ("p", nx)))
     u = ca.mtimes(ca.reshape(K, nu, nx), x) + kff
-    x1 = ca.mtimes(ca.reshape(A, nx, nx), x) + ca.mtimes(ca.reshape(B, nx, nu), u) + b
+    x1 = ca.mtimes(ca.project(ca.reshape(A, nx, nx), A_pattern), x) + ca.mtimes(ca.reshape(B, nx, nu), u) + b
     pi = ca.mtimes(ca.reshape(P, nx, nx), x1) + p
     return ca.Function("nmpc_lq_fwd", [x, K, kff, A, B, b, P, p], [u, x1, pi])
 
 
-def lq_function(N: int, name: str) -> ca.Function:
+def lq_function(stage: ca.Function, N: int, name: str) -> ca.Function:
     """``name(A, B, b, Q, R, grad, D, ug, lbu, lbx, ubx) -> (dw, pi, t, margin)``: the real-time
     QP (the layout of :class:`toolkit.laws.nmpc.ocp_sqp.OcpSqp`, delta form) without its
     inequalities, solved exactly by a Riccati recursion: min sum 1/2 dw^T H dw + grad^T dw s.t. the
@@ -263,7 +264,8 @@ def lq_function(N: int, name: str) -> ca.Function:
     Q = lambda k: blk("Q", nx * nx, k - 1)  # noqa: E731 (Q_k, k = 1..N)
     q = lambda k: v["grad"][k * ns:k * ns + nx] if k < N else v["grad"][N * ns:]  # noqa: E731
     r = lambda k: v["grad"][k * ns + nx:(k + 1) * ns]  # noqa: E731
-    back, back0, fwd = _lq_stage_backward(False), _lq_stage_backward(True), _lq_stage_forward()
+    A_pattern = ca.DM.ones(stage.sparsity_out(1))[:nx, :nx].sparsity()  # d Phi / d x's structural nonzeros
+    back, back0, fwd = _lq_stage_backward(False, A_pattern), _lq_stage_backward(True, A_pattern), _lq_stage_forward(A_pattern)
     P, p = [None] * (N + 1), [None] * (N + 1)
     K, kff = [None] * N, [None] * N
     P[N], p[N] = Q(N), q(N)
@@ -348,7 +350,7 @@ class NmpcProblem:
         self.qp_data_mx = qp_data_function(self.stage, N, name)
         self.ocp_data_mx = ocp_data_function(self.stage, N, f"nmpc_ocp_data_N{N}_rk{s.rk4_steps}")
         self.qp_check_mx = qp_check_function(N, f"nmpc_qp_check_N{N}")
-        self.lq_mx = lq_function(N, f"nmpc_lq_N{N}")
+        self.lq_mx = lq_function(self.stage, N, f"nmpc_lq_N{N}")
         if s.compile:
             (self.qp_data, self.ocp_data, self.qp_check, self.lq), self.compile_info = compile_cached(
                 [self.qp_data_mx, self.ocp_data_mx, self.qp_check_mx, self.lq_mx], name, compiler=compiler, directory=cache)
