@@ -37,9 +37,18 @@ GOLDEN_DIR = Path(__file__).parent / "data"
 SAME_LEVEL_TOL, CROSS_LEVEL_TOL = 1e-12, 1e-7
 
 
-def _warm_start(record) -> int:
-    """The HPIPM warm start level a record's NMPC ran with (records before the hot start: 2)."""
-    return int(record["nmpc_qp_warm_start"]) if "nmpc_qp_warm_start" in record.files else 2
+def _nmpc_variant(record) -> tuple[int, bool]:
+    """How a record's NMPC solved its QPs: (HPIPM's warm start level, whether a QP without an
+    active inequality was answered by the LQ shortcut first); records before the hot start ran
+    (2, False), before the shortcut (3, False)."""
+    warm = int(record["nmpc_qp_warm_start"]) if "nmpc_qp_warm_start" in record.files else 2
+    return warm, bool(record["nmpc_lq_shortcut"]) if "nmpc_lq_shortcut" in record.files else False
+
+
+NMPC_VARIANT = (ocp_sqp.QP_WARM_START, ocp_sqp.QP_LQ_SHORTCUT)  # today's
+# the change each record of a later variant was taken with (make_setpoint_golden.py): its diff
+# against 1aab807's toolkit
+NMPC_PATCH = {(3, False): "setpoint_golden-hot-start.patch", (3, True): "setpoint_golden-lq-shortcut.patch"}
 
 
 def _records() -> dict:
@@ -53,8 +62,8 @@ def _golden(law: str = "") -> tuple[dict, float]:
     hot start moved the NMPC's runs by up to 1e-6 (tests/data/make_setpoint_golden.py), so a
     level whose record predates it is compared with a level whose record does not."""
     records = _records()
-    usable = {k: r for k, r in records.items() if law != "nmpc" or _warm_start(r) == ocp_sqp.QP_WARM_START}
-    assert usable, f"no set-point record ran the NMPC with warm start {ocp_sqp.QP_WARM_START}: re-record (make_setpoint_golden.py)"
+    usable = {k: r for k, r in records.items() if law != "nmpc" or _nmpc_variant(r) == NMPC_VARIANT}
+    assert usable, f"no set-point record ran the NMPC as today's code does {NMPC_VARIANT}: re-record (make_setpoint_golden.py)"
     own = usable.get(numerics_class())
     if own is not None:
         return own, SAME_LEVEL_TOL
@@ -183,25 +192,25 @@ def _record(traj) -> np.ndarray:
 def test_the_set_point_records_of_two_cpu_levels_differ_only_in_the_last_bits():
     """The records are one run on two machines: equal to the cross-level tolerance (what the test
     falls back to on a third level), and each names the level it was taken on. The NMPC's runs
-    are compared where both records ran it with the same HPIPM warm start; a record whose NMPC
-    predates the hot start (x86_64-v4's, taken on a machine this one is not) differs from one
-    after it by up to 1e-6 there and equals it everywhere else."""
+    are compared where both records ran it the same way (:func:`_nmpc_variant`); a record whose
+    NMPC predates the hot start (x86_64-v4's, taken on a machine this one is not) differs from one
+    after it (and after the LQ shortcut) by up to 1e-6 there and equals it everywhere else."""
     records = _records()
     assert set(records) == {"x86_64-v3", "x86_64-v4"}
     a, b = records.values()
     assert str(a["commit"]) == str(b["commit"])
     keys = [k for k in a.files if k.count("/") == 2]
     assert keys == [k for k in b.files if k.count("/") == 2] and len(keys) == 20
-    same_nmpc = _warm_start(a) == _warm_start(b)
+    same_nmpc = _nmpc_variant(a) == _nmpc_variant(b)
     compared = [k for k in keys if same_nmpc or not k.endswith("/nmpc")]
     assert len(compared) >= 18
     assert max(float(np.abs(a[k] - b[k]).max()) for k in compared) < CROSS_LEVEL_TOL
-    # today's warm start has a record on some level (the NMPC's test compares with it), taken
-    # with the change tests/data keeps for re-recording
-    assert ocp_sqp.QP_WARM_START in {_warm_start(r) for r in records.values()}
+    # today's NMPC has a record on some level (the NMPC's test compares with it), and every record
+    # of a later variant was taken with the change tests/data keeps for re-recording
+    assert NMPC_VARIANT in {_nmpc_variant(r) for r in records.values()}
     for r in records.values():
-        if _warm_start(r) == 3:
-            assert str(r["patch"]) == (GOLDEN_DIR / "setpoint_golden-hot-start.patch").read_text()
+        if _nmpc_variant(r) in NMPC_PATCH:
+            assert str(r["patch"]) == (GOLDEN_DIR / NMPC_PATCH[_nmpc_variant(r)]).read_text()
 
 
 @pytest.mark.parametrize("case", ["case1", "case2"])

@@ -24,7 +24,14 @@ and the record keeps its diff (``patch``) and the HPIPM warm start level it ran 
 
     git -C /tmp/golden-main apply $PWD/tests/data/setpoint_golden-hot-start.patch
 
-(the change of ``toolkit/laws/nmpc/ocp_sqp.py`` that made the hot start, against 1aab807's file).
+(the change of ``toolkit/laws/nmpc/ocp_sqp.py`` that made the hot start, against 1aab807's file);
+since the LQ shortcut (``nmpc_lq_shortcut``: a QP without an active inequality answered by an
+exact Riccati solve before HPIPM), instead of that patch
+
+    git -C /tmp/golden-main apply $PWD/tests/data/setpoint_golden-lq-shortcut.patch
+
+(the hot start and the shortcut: ``toolkit/laws/nmpc`` of the branch that made the shortcut
+applied on top of the hot-start patch, against 1aab807's files).
 ``tests/test_reference.py`` compares a law's runs with the record of its own level only when the
 record ran the NMPC with today's warm start level, and otherwise with another level's record that
 did, at the cross-level tolerance. The last
@@ -67,7 +74,8 @@ def main(numerics: str) -> None:
     from toolkit.laws.nmpc import ocp_sqp  # the checkout's (PYTHONPATH)
 
     out = {"commit": np.array(commit), "numerics": np.array(numerics), "patch": np.array(patch),
-           "nmpc_qp_warm_start": np.array(ocp_sqp.QP_WARM_START)}
+           "nmpc_qp_warm_start": np.array(ocp_sqp.QP_WARM_START),
+           "nmpc_lq_shortcut": np.array(bool(getattr(ocp_sqp, "QP_LQ_SHORTCUT", False)))}
     for case in CASES:
         sc = load_scenario(case, ["duration_s=2"])
         for law in LAWS:
