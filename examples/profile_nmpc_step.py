@@ -3,8 +3,8 @@
 Runs Case 1 (multibody plant, 1 s closed loop) with the real-time NMPC, then times each piece of
 one step on the QP the loop ended with, ``--calls`` times each (median, us, ``time.perf_counter_ns``):
 the shift, the compiled QP data (CasADi: RK4 and its Jacobian on every interval), the NumPy bounds
-and gradient, HPIPM's ``d_ocp_qp_set_all`` and the warm start's ``set_solution``, the interior
-point itself per iteration count (cold, 1..4 iterations), ``get_all``, the compiled re-check, and
+and gradient, the LQ shortcut's compiled Riccati solve, HPIPM's ``d_ocp_qp_set_all`` and the warm
+start's ``set_solution``, the interior point itself per iteration count (cold, 1..4 iterations), ``get_all``, the compiled re-check, and
 one ctypes call with no work (``d_ocp_qp_ipm_get_status``). ``quadload bench nmpc`` gives the same
 phases measured inside the closed loop (docs/nmpc-speed.md).
 """
@@ -50,6 +50,7 @@ def profile(calls: int) -> dict[str, float]:
         "d_ocp_qp_set_all (ctypes)": median_us(qp.set_all, calls),
         "d_ocp_qp_sol_set_all (ctypes)": median_us(qp.set_solution, calls),
         "d_ocp_qp_sol_get_all (ctypes)": median_us(qp.get_all, calls),
+        "LQ shortcut's Riccati solve (compiled CasADi, 40 intervals)": median_us(s._lq, calls),
         "re-check (compiled CasADi)": median_us(s._check_qp, calls),
         "empty ctypes call (get_status)": median_us(lambda: lib.d_ocp_qp_ipm_get_status(qp.ws, ctypes.byref(status)), calls),
     }

@@ -1,6 +1,7 @@
 """The NMPC's SQP on HPIPM called directly (:mod:`.hpipm`) on its OCP stage layout: the real-time
-default. The soft state constraints are HPIPM's own slacks with L1 weights; every answer is
-re-checked by a compiled Function from the QP's data."""
+default. The soft state constraints are HPIPM's own slacks with L1 weights; a QP none of whose
+inequalities is active is answered without HPIPM, by an exact Riccati solve of its equality part
+(:meth:`OcpSqp._shortcut`); every answer is re-checked by a compiled Function from the QP's data."""
 
 from __future__ import annotations
 
