@@ -16,8 +16,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/quadload demo --out out/demo
 
+# the test files on every core (pytest-xdist; a file's tests stay in one process, so its fixtures are built once)
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
 
 bench: $(STAMP)
 	$(PY) examples/bench_plant.py
