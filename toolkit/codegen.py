@@ -15,8 +15,12 @@ compiled closed loop, the NMPC and the tuning share.
   one-direction reverse mode ``Function.reverse(1)`` (``reverses=``: both are
   built only on a cache miss; CasADi's version, in the key, fixes what they are). Same problem,
   same key: a second run, or a second process, does not recompile.
+* **units**: a generated file above :data:`SPLIT_BYTES` (the design graph) is cut into translation
+  units (:func:`split_units`) compiled side by side, at most :func:`compile_jobs` compilers at once
+  (``$QUADLOAD_COMPILE_JOBS``, else the usable cores), then linked: the same results to the bit.
 * **writing**: the library is compiled to a temporary file beside its final name and renamed
-  into place: a crash never leaves a half-written library; concurrent workers write the same bytes.
+  into place: a crash or Ctrl-C (the compilers are killed first) never leaves a half-written
+  library; concurrent workers write the same bytes.
 * **fallback**: no compiler, or a failed compile: one warning line on stderr (once per process and
   message), then the Functions run uncompiled on CasADi's virtual machine (same answers, slower).
 * **progress**: a compile (not a cache hit) writes one line on stderr, ``quadload: compiling <stem>
@@ -43,7 +47,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from toolkit.errors import warn_once
+from toolkit.errors import QuadloadError, warn_once
 from toolkit.progress import PROGRESS_ENV
 from toolkit.progress import bar as progress_bar
 from toolkit.progress import mode as progress_mode
@@ -52,7 +56,12 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 CACHE_ENV, COMPILER_ENV = "QUADLOAD_CACHE", "QUADLOAD_CC"
 DEFAULT_CACHE = REPO_ROOT / ".cache" / "quadload"
 CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared")
-CODEGEN_VERSION = "2"  # bump when the way artifacts are built changes (the key then changes with it)
+CODEGEN_VERSION = "3"  # bump when the way artifacts are built changes (the key then changes with it)
+# a generated file above SPLIT_BYTES is compiled as translation units of about UNIT_BYTES of Functions
+# each, side by side (:func:`split_units`): the design graph's 2.7 MB compiled in 41 s of one core,
+# as units 25 s on two (docs/compiled.md); smaller files (the loops, 0.3 MB, 3-5 s) stay whole
+SPLIT_BYTES, UNIT_BYTES = 1_000_000, 256_000
+COMPILE_JOBS_ENV = "QUADLOAD_COMPILE_JOBS"
 
 def show_progress() -> bool:
     """Whether compiles announce themselves: ``$QUADLOAD_PROGRESS`` (1 or 0), else when stderr is
@@ -61,6 +70,21 @@ def show_progress() -> bool:
     if env in ("0", "1"):
         return env == "1"
     return bool(getattr(sys.stderr, "isatty", lambda: False)())
+
+
+def compile_jobs() -> int:
+    """How many compiler processes one compile runs at once: ``$QUADLOAD_COMPILE_JOBS``, else the
+    cores this process may use."""
+    env = os.environ.get(COMPILE_JOBS_ENV, "").strip()
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise QuadloadError(f"${COMPILE_JOBS_ENV} must be a whole number, not '{env}'") from None
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no affinity on this platform
+        return max(1, os.cpu_count() or 1)
 
 
 def cache_dir() -> Path:
@@ -198,13 +222,32 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
         for fn in _with_derivatives(functions, jacobians, reverses):
             cg.add(fn)
         cg.generate(tmp + os.sep)
-        if extra_c:
-            with open(Path(tmp) / c_file, "a") as f:
-                f.write("\n" + extra_c)
+        source = (Path(tmp) / c_file).read_text()
+        units = split_units(source, UNIT_BYTES, extra_c) if len(source) > SPLIT_BYTES else None
         partial = Path(tmp) / "out.so"
+        if units is None:  # one unit: the file as generated, extra_c at its end
+            if extra_c:
+                with open(Path(tmp) / c_file, "a") as f:
+                    f.write("\n" + extra_c)
+            steps = [[[*cmd, *CFLAGS, str(Path(tmp) / c_file), "-o", str(partial), "-lm"]]]
+        else:  # the units side by side (gcc runs one core each), then one link
+            objects = []
+            for u, text in enumerate(units):
+                (Path(tmp) / f"{prefix}_u{u}.c").write_text(text)
+                objects.append(str(Path(tmp) / f"{prefix}_u{u}.o"))
+            compile_only = [f for f in CFLAGS if f != "-shared"]
+            largest_first = sorted(range(len(units)), key=lambda u: -len(units[u]))  # the longest compiles start first
+            steps = [[[*cmd, *compile_only, "-c", str(Path(tmp) / f"{prefix}_u{u}.c"), "-o", objects[u]] for u in largest_first],
+                     [[*cmd, *CFLAGS, *objects, "-o", str(partial), "-lm"]]]
+        res, reason = None, ""
+        deadline = time.perf_counter() + 900
         try:
-            res = _run_with_progress([*cmd, *CFLAGS, str(Path(tmp) / c_file), "-o", str(partial), "-lm"],
-                                     f"compiling {stem} (once; cached in {directory})", timeout=900)
+            for argvs in steps:
+                results = _run_all_with_progress(argvs, f"compiling {stem} (once; cached in {directory})",
+                                                 timeout=deadline - time.perf_counter(), jobs=compile_jobs())
+                res = next((r for r in results if r.returncode != 0), results[0])
+                if res.returncode != 0:
+                    break
         except (OSError, subprocess.SubprocessError) as exc:
             res, reason = None, f"'{' '.join(cmd)}' failed ({exc})"
         if res is not None and res.returncode != 0:
@@ -225,19 +268,44 @@ def _run_with_progress(argv: list[str], label: str, timeout: float) -> subproces
     """``subprocess.run(argv)`` (output captured) with a progress bar of the elapsed time: a
     compile can take a minute and must not look like a hang. A bar on a terminal only: in a log
     the compile's own line (:func:`show_progress`) says it, with its time."""
-    with progress_bar(label, None, unit="s", leave=False, enabled=progress_mode() == "bar") as bar, \
-            subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:
-        t0 = time.perf_counter()
-        while True:
-            try:
-                out, err = proc.communicate(timeout=0.5)
-                break
-            except subprocess.TimeoutExpired:
-                if time.perf_counter() - t0 > timeout:
-                    proc.kill()
-                    raise
-                bar.update(round(time.perf_counter() - t0) - bar.n)
-    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+    return _run_all_with_progress([argv], label, timeout, jobs=1)[0]
+
+
+def _run_all_with_progress(argvs: list[list[str]], label: str, timeout: float, jobs: int) -> list[subprocess.CompletedProcess]:
+    """Each of ``argvs`` run (output captured), at most ``jobs`` at a time, in order of start; one
+    progress bar of the elapsed time over them (as :func:`_run_with_progress`). Results in the order
+    of ``argvs``. On any exception (Ctrl-C, ``timeout`` [s] over all) the running ones are killed
+    and waited for before it propagates."""
+    todo = list(enumerate(argvs))
+    running: list[tuple[int, subprocess.Popen]] = []
+    results: dict[int, subprocess.CompletedProcess] = {}
+    t0 = time.perf_counter()
+    with progress_bar(label, None, unit="s", leave=False, enabled=progress_mode() == "bar") as bar:
+        try:
+            while todo or running:
+                while todo and len(running) < max(1, jobs):
+                    i, argv = todo.pop(0)
+                    running.append((i, subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
+                i, proc = running[0]
+                try:  # the oldest one; the others' pipes are small enough (a compiler's messages) to wait
+                    out, err = proc.communicate(timeout=0.5 if len(running) == 1 else 0.1)
+                    running.pop(0)
+                    results[i] = subprocess.CompletedProcess(argvs[i], proc.returncode, out, err)
+                except subprocess.TimeoutExpired:
+                    for k, (j, other) in enumerate(running[1:], 1):
+                        if other.poll() is not None:  # finished first: collect it, start the next
+                            out, err = other.communicate()
+                            results[j] = subprocess.CompletedProcess(argvs[j], other.returncode, out, err)
+                            running.pop(k)
+                            break
+                    if time.perf_counter() - t0 > timeout:
+                        raise
+                    bar.update(round(time.perf_counter() - t0) - bar.n)
+        finally:
+            for _, proc in running:  # interrupted or timed out: no compiler outlives the request
+                proc.kill()
+                proc.communicate()
+    return [results[i] for i in range(len(argvs))]
 
 
 def compile_cached(functions: Sequence[ca.Function], stem: str, compiler: str | None = None,
@@ -273,3 +341,137 @@ def symbol_name(text: str) -> str:
     underscores, starting with a letter ('proposed+cbf' -> 'proposed_cbf')."""
     name = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9_]", "_", text)).strip("_")
     return name if name[:1].isalpha() else f"f_{name}"
+
+
+# -- one generated file as several translation units ---------------------------------------------------
+
+_EXPORT = "CASADI_SYMBOL_EXPORT"
+_GENERATED = re.compile(r"casadi_f\d+")  # CasADi's names of the Functions a file calls internally
+_HEAD = re.compile(r"^(static\s+)?((?:CASADI_SYMBOL_EXPORT\s+)?)(?:const\s+)?[A-Za-z_]\w*[\s*]+(\w+)\s*\(", re.S)
+_LEXEMES = re.compile(r'/\*.*?\*/|//[^\n]*|"(?:\\.|[^"\\])*"|\'(?:\\.|[^\'\\])*\'', re.S)
+
+
+@dataclass
+class _Item:
+    """One top-level piece of a generated C file: ``kind`` 'common' (preprocessor lines, comments,
+    read-only data: every unit gets them) or 'function' (a generated Function, an exported entry
+    point or a runtime helper such as ``casadi_copy``: exactly one unit defines it)."""
+
+    kind: str
+    text: str
+    name: str = ""
+    static: bool = False
+
+
+def _top_level_items(source: str) -> list[_Item] | None:
+    """``source`` (CasADi's generated C) as top-level items in order, or None where a piece is not
+    one this splitter knows (then the file is compiled whole)."""
+    items: list[_Item] = []
+    lines = source.split("\n")
+    i, cxx = 0, 0
+    while i < len(lines):
+        line = lines[i]
+        s = line.strip()
+        if cxx or not s or s.startswith("#"):  # preprocessor, blank, or inside an `#ifdef __cplusplus`
+            if s.startswith("#ifdef __cplusplus") or (cxx and s.startswith("#if")):
+                cxx += 1
+            elif cxx and s.startswith("#endif"):
+                cxx -= 1
+            items.append(_Item("common", line + "\n"))
+            i += 1
+            continue
+        if s.startswith("/*"):  # a comment, possibly over several lines
+            j = i
+            while "*/" not in lines[j] and j + 1 < len(lines):
+                j += 1
+            if not lines[j].rstrip().endswith("*/"):
+                return None
+            items.append(_Item("common", "\n".join(lines[i:j + 1]) + "\n"))
+            i = j + 1
+            continue
+        depth, opened, j = 0, False, i
+        while j < len(lines):  # one declaration or definition: until its braces close
+            code = _LEXEMES.sub(" ", lines[j])
+            depth += code.count("{") - code.count("}")
+            opened = opened or "{" in code
+            j += 1
+            tail = code.rstrip()
+            if depth == 0 and (tail.endswith(";") or (opened and tail.endswith("}"))):
+                break
+        else:
+            return None
+        text = "\n".join(lines[i:j]) + "\n"
+        i = j
+        head = _LEXEMES.sub(" ", text.split("{", 1)[0] if "{" in text else text)
+        if text.startswith("static const ") and "=" in head and "(" not in head.split("=")[0]:
+            items.append(_Item("common", text))  # read-only data (sparsity patterns, constants)
+            continue
+        m = _HEAD.match(text)
+        if m is None or not text.rstrip().endswith("}") or "=" in head:
+            return None  # e.g. mutable file-scope state: one copy only, so the file stays whole
+        static, exported, name = bool(m.group(1)), bool(m.group(2)), m.group(3)
+        if not static and not exported and not _GENERATED.fullmatch(name):
+            items.append(_Item("function", text, name))  # a runtime helper (casadi_copy, ...)
+        elif static == bool(_GENERATED.fullmatch(name)) and static != exported:
+            items.append(_Item("function", text, name, static))
+        else:
+            return None
+    return items
+
+
+def _prototype(item: _Item) -> str:
+    """``item``'s declaration (without ``static``: a function another unit calls is external)."""
+    head = item.text.split("{", 1)[0].strip()
+    return (head[len("static"):].lstrip() if item.static else head) + ";\n"
+
+
+def split_units(source: str, unit_bytes: int, extra_c: str = "") -> list[str] | None:
+    """``source`` (CasADi's generated C) as translation units that, compiled separately and linked,
+    make the library the whole file makes, to the bit: each function is defined in one unit
+    (contiguous runs of the file's order of at most ``unit_bytes`` [bytes of C], or one function
+    larger than that), every unit has the file's preprocessor lines and read-only data, and a
+    declaration of each function it calls from another unit (which then loses its ``static``; its
+    name carries the file's unique prefix). The runtime helpers stay defined once, external, as in
+    the whole file: static copies in each unit let gcc inline ``casadi_fmax`` and co., which changed
+    results in the last bits. ``extra_c`` goes at the end of the last unit, as it goes at the end
+    of the whole file. None when that makes one unit, or the file has a piece this does not know."""
+    items = _top_level_items(source)
+    if items is None:
+        return None
+    functions = [k for k, it in enumerate(items) if it.kind == "function"]
+    owner: dict[int, int] = {}
+    unit, size = 0, 0
+    for k in functions:
+        n = len(items[k].text)
+        if size and size + n > unit_bytes:
+            unit, size = unit + 1, 0
+        owner[k] = unit
+        size += n
+    units = unit + 1
+    if units < 2:
+        return None
+    defined = {items[k].name: k for k in functions}
+    word = re.compile(r"\b(" + "|".join(map(re.escape, defined)) + r")\s*\(")
+    calls = {k: {defined[n] for n in word.findall(_LEXEMES.sub(" ", items[k].text)) if defined[n] != k} for k in functions}
+    extra_calls = {defined[n] for n in word.findall(_LEXEMES.sub(" ", extra_c))} if extra_c else set()
+    last = units - 1
+    external = {c for k in functions for c in calls[k] if owner[c] != owner[k]} | {c for c in extra_calls if owner[c] != last}
+    needs: list[set[int]] = [set() for _ in range(units)]
+    for k in functions:
+        needs[owner[k]] |= {c for c in calls[k] if owner[c] != owner[k]}
+    needs[last] |= {c for c in extra_calls if owner[c] != last}
+    out = []
+    for u in range(units):
+        parts, declared = [], False
+        for k, it in enumerate(items):
+            if it.kind == "function" and owner[k] != u:
+                continue
+            if it.kind == "function" and not declared:  # the other units' Functions this one calls, before its first own
+                parts += [_prototype(items[c]) for c in sorted(needs[u])]
+                declared = True
+            text = it.text
+            if it.kind == "function" and k in external:
+                text = text[len("static"):].lstrip() if it.static else text
+            parts.append(text)
+        out.append("".join(parts) + (("\n" + extra_c) if extra_c and u == last else ""))
+    return out
