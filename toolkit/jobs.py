@@ -7,15 +7,19 @@ They compose the library (simulation, compiled loop, tuning, reproduction, verif
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
 import time
 import tomllib
 from pathlib import Path
 
-from toolkit.compiled import rollout
+from toolkit.compiled import compilable, rollout
 from toolkit.errors import QuadloadError
 from toolkit.io import write_json
-from toolkit.laws import controller_names, spec_of
+from toolkit.laws import controller_names, make_controller, spec_of
 from toolkit.reproduction.claims import paper_law
 from toolkit.reproduction.report import CASES, reproduce
 from toolkit.simulation import metrics
@@ -27,7 +31,7 @@ from toolkit.simulation.trajectory import save_trajectory
 from toolkit.tuning.pareto import design_sweep, write_fronts
 from toolkit.tuning.tune import provenance_of, tune
 from toolkit.viz.animation import write_animation, write_comparison
-from verification.campaign import CampaignSpec
+from verification.campaign import CampaignSpec, evaluate_index
 from verification.verify import run_verification
 
 ENGINES = ("reference", "compiled", "vm")
@@ -104,6 +108,11 @@ def demo(out: Path, names: list[str] | None, design_budget: int, full: bool = Fa
     overrides = list(overrides)
     out = Path(out)
     names = names or controller_names(closed_loop=True)
+    with Prefetch(names, overrides):
+        return _demo(out, names, design_budget, full, log, overrides)
+
+
+def _demo(out: Path, names: list[str], design_budget: int, full: bool, log, overrides: list) -> int:
     log("quadload demo (1/4): the plant alone, rotors off and at open-loop hover thrust (scenario 'swing')")
     for controller in (n for n in controller_names() if not spec_of(n).closed_loop):
         m = simulate_to(out / "plant" / controller, "swing", controller, overrides)
@@ -150,6 +159,57 @@ def demo(out: Path, names: list[str] | None, design_budget: int, full: bool = Fa
         reports.append(out / "verify" / plant / "report.html")
     log(f"reports: {out / 'reproduce' / 'index.html'}, " + ", ".join(str(r) for r in reports))
     return 0
+
+
+def prefetch_compiles(names: list[str], overrides: list) -> None:
+    """Build, and compile into the cache, what the demo's steps 3 and 4 will ask for, in the order
+    they ask: per controller (solver-per-step laws first, as the reproduction runs them) its
+    multibody run's compiled loop or the NMPC's QP data, then one sample of each verification
+    campaign (the design-plant ODE and monitors, the multibody loop with its monitors). The same
+    calls as those steps make (the same cache keys); what is in the cache already is only loaded."""
+    scenario = scenario_for(load_scenario("case1", [*overrides, "duration_s=0.1"]), "multibody")
+    for name in sorted(names, key=lambda n: spec_of(n).law is not None):
+        ctl = make_controller(name, scenario)  # the NMPC compiles its QP data here
+        if compilable(ctl) is None:
+            rollout(scenario, ctl)
+    for plant in ("design", "multibody"):
+        evaluate_index(CampaignSpec(case="case2", controller=paper_law(), plant=plant, seed=0, samples=1,
+                                    overrides=tuple(overrides)), 0)
+
+
+class Prefetch:
+    """:func:`prefetch_compiles` in a background process at the lowest CPU priority (nice 19), from
+    the start of the demo: its compilers take the core the demo's own work leaves idle (steps 1-2
+    run one process) and give it back at once when the demo wants it. Quiet: a compile it fails
+    is tried again, and reported, by the step that needs it. Closed (Ctrl-C, an error, the end):
+    interrupted like the demo, so it kills its compilers and leaves no file in the cache."""
+
+    def __init__(self, names: list[str], overrides: list):
+        code = ("import json, sys; sys.path.insert(0, sys.argv[1]); from toolkit.jobs import prefetch_compiles; "
+                "prefetch_compiles(*json.loads(sys.argv[2]))")
+        root = str(Path(__file__).resolve().parents[1])
+        self.proc = subprocess.Popen([sys.executable, "-c", code, root, json.dumps([list(names), list(overrides)])],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     env={**os.environ, "QUADLOAD_PROGRESS": "0"}, preexec_fn=_lowest_priority)
+
+    def __enter__(self) -> Prefetch:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.proc.poll() is None:  # still compiling: stop it the way Ctrl-C does
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def _lowest_priority() -> None:
+    os.nice(19)
 
 
 def live_tuning(controller: str, budget: int, out: Path, log=print, source: Path = SHIPPED_LIVE) -> dict:
