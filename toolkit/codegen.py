@@ -59,7 +59,8 @@ CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC
 CODEGEN_VERSION = "3"  # bump when the way artifacts are built changes (the key then changes with it)
 # a generated file above SPLIT_BYTES is compiled as translation units of about UNIT_BYTES of Functions
 # each, side by side (:func:`split_units`): the design graph's 2.7 MB compiled in 41 s of one core,
-# as units 25 s on two (docs/compiled.md); smaller files (the loops, 0.3 MB, 3-5 s) stay whole
+# as units 25 s on two (docs/compiled.md); smaller files (the loops, 0.3 MB, 3-5 s) stay whole.
+# Not in the key (the units give the whole file's results to the bit): bump CODEGEN_VERSION with them
 SPLIT_BYTES, UNIT_BYTES = 1_000_000, 256_000
 COMPILE_JOBS_ENV = "QUADLOAD_COMPILE_JOBS"
 
