@@ -24,6 +24,12 @@ def test_prefetch_compiles_what_the_later_steps_load(tmp_path, monkeypatch):
     for plant in ("design", "multibody"):
         evaluate_index(CampaignSpec(case="case2", controller=paper_law(), plant=plant, seed=0, samples=4), 3)
     assert sorted(p.name for p in tmp_path.glob("*.so")) == made
+    # the demo's background process (this checkout's toolkit, whatever its working directory) runs
+    # the same calls to the end: with everything cached it only loads, and exits 0
+    monkeypatch.chdir(tmp_path)
+    pf = jobs.Prefetch(["pid"], [])
+    assert pf.proc.wait(timeout=300) == 0
+    assert sorted(p.name for p in tmp_path.glob("*.so")) == made
 
 
 def test_closing_the_prefetch_stops_it_without_leftovers(tmp_path, monkeypatch):

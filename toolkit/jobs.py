@@ -185,12 +185,13 @@ class Prefetch:
     interrupted like the demo, so it kills its compilers and leaves no file in the cache."""
 
     def __init__(self, names: list[str], overrides: list):
-        code = ("import json, sys; sys.path.insert(0, sys.argv[1]); from toolkit.jobs import prefetch_compiles; "
-                "prefetch_compiles(*json.loads(sys.argv[2]))")
+        code = "import json, sys; from toolkit.jobs import prefetch_compiles; prefetch_compiles(*json.loads(sys.argv[1]))"
+        # the child imports this checkout's toolkit (first on its PYTHONPATH), whatever its working directory holds
         root = str(Path(__file__).resolve().parents[1])
-        self.proc = subprocess.Popen([sys.executable, "-c", code, root, json.dumps([list(names), list(overrides)])],
+        path = os.pathsep.join([root] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))
+        self.proc = subprocess.Popen([sys.executable, "-c", code, json.dumps([list(names), list(overrides)])],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                     env={**os.environ, "QUADLOAD_PROGRESS": "0"}, preexec_fn=_lowest_priority)
+                                     env={**os.environ, "QUADLOAD_PROGRESS": "0", "PYTHONPATH": path}, preexec_fn=_lowest_priority)
 
     def __enter__(self) -> Prefetch:
         return self
