@@ -8,6 +8,7 @@ import signal
 import sys
 import textwrap
 import threading
+import time
 
 import casadi as ca
 import numpy as np
@@ -141,11 +142,16 @@ def test_a_failing_unit_falls_back_as_a_failing_whole_file_does(tmp_path, monkey
 
 def test_ctrl_c_during_unit_compiles_kills_them_and_leaves_no_file(tmp_path, monkeypatch):
     """Ctrl-C while two units compile: KeyboardInterrupt propagates (the CLI's exit 130), the
-    compilers are gone, the cache holds neither a library nor a temporary directory."""
+    compilers are gone with the children they started (as gcc starts cc1, which holds its pipes:
+    killing the driver alone left the interrupt waiting on them for the whole compile), the cache
+    holds neither a library nor a temporary directory."""
     pids = tmp_path / "pids"
     pids.mkdir()
     cc = _fake_compiler(tmp_path, f"""
+        import subprocess
+        child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])  # inherits the pipes
         open(os.path.join({str(pids)!r}, str(os.getpid())), 'w').close()
+        open(os.path.join({str(pids)!r}, "child-" + str(child.pid)), 'w').close()
         time.sleep(60)
         """)
     monkeypatch.setattr(codegen, "SPLIT_BYTES", 0)
@@ -155,21 +161,31 @@ def test_ctrl_c_during_unit_compiles_kills_them_and_leaves_no_file(tmp_path, mon
 
     def interrupt_when_both_run():
         for _ in range(600):
-            if len(list(pids.iterdir())) >= 2:
+            if len(list(pids.iterdir())) >= 4:
                 break
             threading.Event().wait(0.05)
         signal.pthread_kill(main, signal.SIGINT)
 
     cache = tmp_path / "cache"
     threading.Thread(target=interrupt_when_both_run, daemon=True).start()
+    t0 = time.monotonic()
     with pytest.raises(KeyboardInterrupt):
         codegen.compile_functions([_nested()], "units_probe", cache, compiler=cc)
-    started = [int(p.name) for p in pids.iterdir()]
-    assert len(started) == 2  # two at once (QUADLOAD_COMPILE_JOBS), the others never started
+    assert time.monotonic() - t0 < 30  # not the 60 s the children sleep: they were killed, not waited for
+    started = [int(p.name.removeprefix("child-")) for p in pids.iterdir()]
+    assert len(started) == 4  # two at once (QUADLOAD_COMPILE_JOBS) and their children, the others never started
     for pid in started:
-        with pytest.raises(ProcessLookupError):
-            os.kill(pid, 0)
+        assert _gone(pid), pid
     assert not list(cache.iterdir())
+
+
+def _gone(pid: int) -> bool:
+    """No such process, or a zombie (killed; the orphaned child waits for init to reap it)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
 
 
 def test_runs_come_back_in_order_with_their_words():

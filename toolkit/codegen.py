@@ -30,12 +30,14 @@ compiled closed loop, the NMPC and the tuning share.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import platform
 import re
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -286,7 +288,10 @@ def _run_all_with_progress(argvs: list[list[str]], label: str, timeout: float, j
             while todo or running:
                 while todo and len(running) < max(1, jobs):
                     i, argv = todo.pop(0)
-                    running.append((i, subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
+                    # its own process group: an interrupt kills the driver's cc1 and as too, which hold its
+                    # pipes (killing gcc alone left cc1 compiling for up to a minute while we waited on them)
+                    running.append((i, subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                                        start_new_session=True)))
                 i, proc = running[0]
                 try:  # the oldest one; the others' pipes are small enough (a compiler's messages) to wait
                     out, err = proc.communicate(timeout=0.5 if len(running) == 1 else 0.1)
@@ -303,8 +308,9 @@ def _run_all_with_progress(argvs: list[list[str]], label: str, timeout: float, j
                         raise
                     bar.update(round(time.perf_counter() - t0) - bar.n)
         finally:
-            for _, proc in running:  # interrupted or timed out: no compiler outlives the request
-                proc.kill()
+            for _, proc in running:  # interrupted or timed out: no compiler (nor its children) outlives the request
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
                 proc.communicate()
     return [results[i] for i in range(len(argvs))]
 
