@@ -235,13 +235,15 @@ class GradientObjective:
             return self.c0 + self._G @ (np.asarray(theta, float) - self.spec.start())
         return self.constants(np.asarray(theta, float))
 
-    def _per_case(self, C: np.ndarray, jobs: list[tuple[int, object]], trajectories: list | None = None) -> list:
+    def _per_case(self, C: np.ndarray, jobs: list[tuple[int, object]], trajectories: list | None = None,
+                  alongside: list | None = None) -> list:
         """Case outputs at loop constants C (nc x cases), one per job (case k, what): "values":
         ((J, exact worst margins, soft minima) (9,), and the trajectory (Y, Z, M) the adjoint
         needs); a tuple of output indices (0: J, 1-4: the soft minima; 1 or all 5 of them):
         their derivatives d/dc (len x nc) by an adjoint sweep over ``trajectories[k]``. The jobs
         run on :attr:`threads` threads, each with its own callers (work arrays); results in job
-        order."""
+        order. ``alongside``: [f], f() is called on this thread while the jobs run (its result
+        replaces f in the list): Python work that fills the core the jobs' tail leaves idle."""
         C = np.asarray(C, float)
         out: list = [None] * len(jobs)
         # one queue of jobs for every thread (each takes the next when its last is done: the jobs
@@ -279,9 +281,14 @@ class GradientObjective:
         n_threads = min(self.threads, len(jobs))
         if n_threads <= 1:
             run()
+            if alongside:
+                alongside[0] = alongside[0]()
         else:
             with ThreadPoolExecutor(max_workers=n_threads) as pool:
-                for f in [pool.submit(run) for _ in range(n_threads)]:
+                futures = [pool.submit(run) for _ in range(n_threads)]
+                if alongside:
+                    alongside[0] = alongside[0]()
+                for f in futures:
                     f.result()  # a failed call raises here
         return out
 
@@ -381,13 +388,15 @@ class GradientObjective:
             jobs += [(k, (j,)) for j in outputs] if one_by_one else [(k, tuple(range(N_OUT)))]
         jobs.sort(key=lambda job: -len(job[1]))  # the longest first: the threads share them out
         dcs = [np.zeros((1 + n_g, self.loop.C.size)) for _ in range(n_cases)]
-        for (k, outputs), part in zip(jobs, self._per_case(C, jobs, trajectories)):
+        # the stability margin's differences (Python, the GIL) while the sweeps (C, GIL released) run
+        stability = [lambda: self.stability_gradient(theta)]
+        for (k, outputs), part in zip(jobs, self._per_case(C, jobs, trajectories, alongside=stability)):
             dcs[k][list(outputs)] = part
         dC = np.hstack([weights[:, k:k + 1] * dcs[k] for k in range(n_cases)])  # (1 + 4) x (nc * cases), case by case
         dCdth = self.constants_jacobian(theta)
         D = dCdth.transpose(1, 0, 2).reshape(-1, theta.size)  # vec(C) column-major: case by case
         d = dC @ D
-        return d[0], np.vstack([d[1:], self.stability_gradient(theta)])
+        return d[0], np.vstack([d[1:], stability[0]])
 
     def _scenarios(self):
         seen = {}
