@@ -316,13 +316,19 @@ class GradientObjective:
         except QuadloadError:
             return math.nan, np.full(len(SMOOTH_CONSTRAINTS), math.nan)
         V = self._case_values(theta, C)[0]
-        n_g = len(KS_RHO)
+        J, g = self._across_cases(V, V[0])
+        return J, np.append(g, stab)
+
+    def _across_cases(self, V: np.ndarray, costs: np.ndarray) -> tuple[float, np.ndarray]:
+        """(J, the graph's constraints >= 0) across the cases from their values V: the sum of the
+        design cases' ``costs``, each constraint's worst case (masked where a case does not count)
+        less its bound."""
         J = 0.0
         for k in range(V.shape[1]):  # in case order, as the sum over the cases always ran
-            J += float(V[0, k] * self._design[k])
-        G = V[1:1 + n_g] * self._keep + (1.0 - self._keep) * MASKED
+            J += float(costs[k] * self._design[k])
+        G = V[1:1 + len(KS_RHO)] * self._keep + (1.0 - self._keep) * MASKED
         worst = np.fmin.reduce(G, axis=1)  # C's fmin, as the compiled minimum (a NaN entry is passed over)
-        return J, np.append(worst - self._bounds(), stab)
+        return J, worst - self._bounds()
 
     def exact(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         """:meth:`Objective.evaluate`'s (J, c) at theta (:data:`CONSTRAINT_NAMES` order) from the
@@ -342,16 +348,11 @@ class GradientObjective:
                 C = None
             if C is not None:
                 V = self._case_values(theta, C)[0]
-                J_exact, quiet, finite = V[-3], V[-2], V[-1]
-                if np.all(quiet > 0) and np.all(np.isfinite(finite)) and np.all(np.isfinite(V)):
+                J_exact, quiet = V[-3], V[-2]  # the last row, the finiteness sum, is tested with all of V
+                if np.all(quiet > 0) and np.all(np.isfinite(V)):
                     self.exact_from_graph += 1
-                    n_g = len(KS_RHO)
-                    J = 0.0
-                    for k in range(V.shape[1]):  # in case order, as Objective.evaluate sums them
-                        J += float(J_exact[k] * self._design[k])
-                    G = V[1:1 + n_g] * self._keep + (1.0 - self._keep) * MASKED
-                    g = dict(zip(GRAPH_CONSTRAINTS, np.fmin.reduce(G, axis=1) - self._bounds()))
-                    g |= {"finished": 1.0, "stability": stab}
+                    J, worst = self._across_cases(V, J_exact)
+                    g = dict(zip(GRAPH_CONSTRAINTS, worst)) | {"finished": 1.0, "stability": stab}
                     out = np.array([g[k] for k in CONSTRAINT_NAMES])
                     out.flags.writeable = False
                     return J, out
