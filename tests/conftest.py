@@ -4,12 +4,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from toolkit import interrupt
 from toolkit.model.params import load_plant_params
 from toolkit.plant.system import build_system
 
 # no progress lines in the tests' captured stderr (tests that check progress set it themselves); the
 # CLI subprocesses the tests start inherit it
 os.environ.setdefault("QUADLOAD_PROGRESS", "0")
+
+
+@pytest.fixture(autouse=True)
+def _no_interrupt_left_behind():
+    """A test that presses Ctrl-C (a SIGINT to this process) leaves toolkit.interrupt's flag set;
+    the next test in the same process would stop at its first interrupt.check()."""
+    yield
+    interrupt.reset()
 
 
 @pytest.fixture(scope="session")

@@ -7,6 +7,19 @@ compiled closed loop, the NMPC and the tuning share.
   loops. ``-ffp-contract=off``: no fused multiply-adds, so compiled code computes what CasADi's
   virtual machine computes, to the bit; ``-march=native`` still vectorises for this CPU (a 30 s
   Case 1 closed loop: 35.7 ms against 36.5 ms without it, 33.8 ms with fusion allowed, here).
+  ``-fno-semantic-interposition``: CasADi's runtime helpers (``casadi_fmax``, ``casadi_sq``, ...) are
+  external functions, which ``-fPIC`` alone may not inline (a library loaded later could replace
+  them); nothing replaces them here, so calls to them inline (a file cut into units, below, compiles
+  without it: there it made the units' results differ from the whole file's). With :data:`MINMAX_PRELUDE` (below)
+  a 20 s multibody rollout's compiled loop ran in 0.87-0.91 of its time (``pid+cbf``, ``proposed``,
+  ``pid``, the same numbers to the bit: ``python examples/compiled_flags.py``).
+* **fmax and fmin inline**: the helpers call C's ``fmax``/``fmin`` (a filtered law's CBF QP ~700
+  times a control period), a call into libm each. :data:`MINMAX_PRELUDE`, included before the
+  generated file, defines them as the two comparisons libm's x86-64 versions compute (ties and
+  a NaN against a number as libm has them), used only where :func:`inline_minmax` finds this
+  process's libm agreeing on every case of :data:`MINMAX_CASES` to the bit: compiled code computes
+  what it computed calling libm (CasADi's virtual machine differs from both only where it always
+  did: the sign of a tie of zeros, a NaN's payload).
 * **cache directory**: ``$QUADLOAD_CACHE`` (``~`` expanded), else ``<repo>/.cache/quadload``.
 * **key**: SHA-256 of :data:`CODEGEN_VERSION`, CasADi's version, the compiler's command and
   version line, the flags, the CPU's model and feature flags (what ``-march=native`` compiles
@@ -31,13 +44,17 @@ compiled closed loop, the NMPC and the tuning share.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import hashlib
+import math
 import os
 import platform
 import re
 import shlex
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import tempfile
@@ -57,14 +74,63 @@ from toolkit.progress import mode as progress_mode
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CACHE_ENV, COMPILER_ENV = "QUADLOAD_CACHE", "QUADLOAD_CC"
 DEFAULT_CACHE = REPO_ROOT / ".cache" / "quadload"
-CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared")
-CODEGEN_VERSION = "3"  # bump when the way artifacts are built changes (the key then changes with it)
+CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-semantic-interposition", "-fPIC", "-shared")
+CODEGEN_VERSION = "4"  # bump when the way artifacts are built changes (the key then changes with it)
 # a generated file above SPLIT_BYTES is compiled as translation units of about UNIT_BYTES of Functions
 # each, side by side (:func:`split_units`): the design graph's 2.7 MB compiled in 41 s of one core,
 # as units 25 s on two (docs/compiled.md); smaller files (the loops, 0.3 MB, 3-5 s) stay whole.
 # Not in the key (the units give the whole file's results to the bit): bump CODEGEN_VERSION with them
 SPLIT_BYTES, UNIT_BYTES = 1_000_000, 256_000
 COMPILE_JOBS_ENV = "QUADLOAD_COMPILE_JOBS"
+
+# included before every generated file where libm agrees (inline_minmax); in the key when used
+MINMAX_PRELUDE = """#include <math.h>
+/* quadload: C's fmax/fmin as this libm computes them (toolkit.codegen.inline_minmax checked it):
+   ties (+0, -0 too) give the second argument, a NaN against a number gives the number */
+static inline double quadload_fmax(double a, double b) { return a > b ? a : (b != b ? a : b); }
+static inline double quadload_fmin(double a, double b) { return a < b ? a : (b != b ? a : b); }
+#define fmax quadload_fmax
+#define fmin quadload_fmin
+"""
+_NAN2 = struct.unpack("<d", struct.pack("<Q", 0x7FF8_0000_0000_0001))[0]  # a quiet NaN with another payload
+# (a, b) pairs the prelude must agree with libm on, to the bit: signed zeros, infinities, NaNs, subnormals
+MINMAX_CASES = tuple((a, b) for a in (0.0, -0.0, 1.0, -1.0, 2.5, math.inf, -math.inf, math.nan, _NAN2, 5e-324, -1e308)
+                     for b in (0.0, -0.0, 1.0, -1.0, 2.5, math.inf, -math.inf, math.nan, -math.nan, 5e-324, 1e308))
+
+
+def _bits(x: float) -> int:
+    return struct.unpack("<Q", struct.pack("<d", x))[0]
+
+
+def prelude_fmax(a: float, b: float) -> float:
+    """What :data:`MINMAX_PRELUDE`'s ``fmax`` computes, in Python."""
+    return a if a > b else (a if b != b else b)
+
+
+def prelude_fmin(a: float, b: float) -> float:
+    """What :data:`MINMAX_PRELUDE`'s ``fmin`` computes, in Python."""
+    return a if a < b else (a if b != b else b)
+
+
+@lru_cache(maxsize=1)
+def inline_minmax() -> bool:
+    """Whether this process's libm computes ``fmax``/``fmin`` as :data:`MINMAX_PRELUDE` does on every
+    case of :data:`MINMAX_CASES`, to the bit (False: no libm found, or one case differs; then the
+    generated code calls libm as before)."""
+    name = ctypes.util.find_library("m")
+    if name is None:
+        return False
+    try:
+        libm = ctypes.CDLL(name)
+    except OSError:
+        return False
+    for fn, mine in (("fmax", prelude_fmax), ("fmin", prelude_fmin)):
+        f = getattr(libm, fn)
+        f.restype, f.argtypes = ctypes.c_double, [ctypes.c_double, ctypes.c_double]
+        if any(_bits(f(a, b)) != _bits(mine(a, b)) for a, b in MINMAX_CASES):
+            return False
+    return True
+
 
 def show_progress() -> bool:
     """Whether compiles announce themselves: ``$QUADLOAD_PROGRESS`` (1 or 0), else when stderr is
@@ -171,12 +237,14 @@ class Artifact:
 
 def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Path | None = None,
                       compiler: str | None = None, jacobians: Sequence[int] = (), reverses: Sequence[int] = (),
-                      extra_c: str = "") -> Artifact:
+                      extra_c: str = "", cflags: Sequence[str] | None = None, minmax_prelude: bool | None = None) -> Artifact:
     """C for ``functions`` (exported by name) compiled into one shared library, cached by key;
     ``jacobians``: indices of functions whose ``jacobian()`` (named ``jac_<name>``) is exported too;
     ``reverses``: indices of functions whose ``reverse(1)`` (a vector-Jacobian product, named
     ``adj1_<name>``) is exported too; ``extra_c``: C source appended to the generated file (it may
-    call the exported Functions; part of the key).
+    call the exported Functions; part of the key). ``cflags`` (default :data:`CFLAGS`) and
+    ``minmax_prelude`` (default :func:`inline_minmax`) are for comparing builds
+    (``examples/compiled_flags.py``); both are in the key.
 
     On a compiler problem the returned artifact has ``path`` None and the ``reason``; the warning
     line says so once."""
@@ -184,7 +252,9 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
     cmd = compiler_command(compiler)
     version = _compiler_version(tuple(cmd))
     h = hashlib.sha256()
-    for part in (CODEGEN_VERSION, ca.__version__, " ".join(cmd), version or "none", " ".join(CFLAGS), cpu_fingerprint()):
+    cflags = tuple(CFLAGS if cflags is None else cflags)
+    prelude = MINMAX_PRELUDE if (inline_minmax() if minmax_prelude is None else minmax_prelude) else ""
+    for part in (CODEGEN_VERSION, ca.__version__, " ".join(cmd), version or "none", " ".join(cflags), cpu_fingerprint(), prelude):
         h.update(part.encode())
         h.update(b"\0")
     for fn in functions:
@@ -226,22 +296,29 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
             cg.add(fn)
         cg.generate(tmp + os.sep)
         source = (Path(tmp) / c_file).read_text()
+        flags = list(cflags)
+        if prelude:  # before the generated file (and before each of its units)
+            (Path(tmp) / "quadload_prelude.h").write_text(prelude)
+            flags = ["-include", str(Path(tmp) / "quadload_prelude.h"), *flags]
         units = split_units(source, UNIT_BYTES, extra_c) if len(source) > SPLIT_BYTES else None
         partial = Path(tmp) / "out.so"
         if units is None:  # one unit: the file as generated, extra_c at its end
             if extra_c:
                 with open(Path(tmp) / c_file, "a") as f:
                     f.write("\n" + extra_c)
-            steps = [[[*cmd, *CFLAGS, str(Path(tmp) / c_file), "-o", str(partial), "-lm"]]]
+            steps = [[[*cmd, *flags, str(Path(tmp) / c_file), "-o", str(partial), "-lm"]]]
         else:  # the units side by side (gcc runs one core each), then one link
             objects = []
             for u, text in enumerate(units):
                 (Path(tmp) / f"{prefix}_u{u}.c").write_text(text)
                 objects.append(str(Path(tmp) / f"{prefix}_u{u}.o"))
-            compile_only = [f for f in CFLAGS if f != "-shared"]
+            # units without -fno-semantic-interposition: with it, the functions a unit exports to the others
+            # become inlinable in their own unit and a split loop's trajectory moved by 4e-14 (Case 3, proposed)
+            # from the whole file's, which it equals without it (tests/test_codegen_units.py)
+            compile_only = [f for f in flags if f not in ("-shared", "-fno-semantic-interposition")]
             largest_first = sorted(range(len(units)), key=lambda u: -len(units[u]))  # the longest compiles start first
             steps = [[[*cmd, *compile_only, "-c", str(Path(tmp) / f"{prefix}_u{u}.c"), "-o", objects[u]] for u in largest_first],
-                     [[*cmd, *CFLAGS, *objects, "-o", str(partial), "-lm"]]]
+                     [[*cmd, *cflags, *objects, "-o", str(partial), "-lm"]]]  # linking: no prelude
         res, reason = None, ""
         deadline = time.perf_counter() + 900
         try:

@@ -23,6 +23,11 @@ def install() -> None:
         signal.signal(signal.SIGINT, _handler)
 
 
+def reset() -> None:
+    """Forget a Ctrl-C already handled (a test that sent one; the next command starts clean)."""
+    _REQUESTED.clear()
+
+
 def requested() -> bool:
     return _REQUESTED.is_set()
 
