@@ -135,9 +135,11 @@ def worst(margins: np.ndarray, names, t: np.ndarray, states: np.ndarray | None =
     out = {}
     for j, name in enumerate(names):
         col = margins[:, j]
-        if not np.isfinite(col).any():
-            continue
-        k = int(np.nanargmin(col))
+        k = int(np.argmin(col))  # the first smallest, or the first NaN (then nanargmin below, which skips them)
+        if not math.isfinite(col[k]):  # a NaN, or an infinite minimum: is any margin finite at all?
+            if not np.isfinite(col).any():
+                continue
+            k = int(np.nanargmin(col))
         entry = {"min_margin": float(col[k]), "t_s": float(t[k]), "violated": bool(col[k] < 0)}
         if col[k] < 0:
             entry["first_violation_t_s"] = float(t[int(np.argmax(col < 0))])

@@ -423,6 +423,13 @@ CASADI_SYMBOL_EXPORT void chunk_release(int mem) {{ (void) mem; }}
         chunk.bind_arg(3, np.tile(c, (K, 1)))  # c for each period (mapaccum has no broadcast)
         if q:
             chunk.bind_arg(1, z)
+        # chunk j's rows of the inputs and results that advance with it (the compiled chunk's
+        # eleventh result, quiet, too), bound in one step; ys and z's row below
+        per_row = [(2, flags, K), (4, D, K * P), (5, R, K)]
+        res_rows = ([(1, out["Z"], K)] + [(i, out[k], K * P) for i, k in enumerate(("Y", "O", "U", "S", "K"), start=2)]
+                    + [(i, out[k], K) for i, k in enumerate(("F", "M", "dom"), start=7)]
+                    + ([(10, out["quiet"], K)] if isinstance(chunk, _NativeCaller) else []))
+        bind_chunk = chunk.stepped_rows(per_row, res_rows)
         for j in range(q):
             k0 = j * K
             if deadline is not None and time.perf_counter() > deadline:
@@ -432,17 +439,8 @@ CASADI_SYMBOL_EXPORT void chunk_release(int mem) {{ (void) mem; }}
             chunk.bind_arg_rows(0, ys, (2 - cur) * K - 1, (2 - cur) * K)
             if j:
                 chunk.bind_arg_rows(1, out["Z"], k0 - 1, k0)
-            chunk.bind_arg_rows(2, flags, k0, k0 + K)
-            chunk.bind_arg_rows(4, D, k0 * P, (k0 + K) * P)
-            chunk.bind_arg_rows(5, R, k0, k0 + K)
+            bind_chunk(j)
             chunk.bind_res_rows(0, ys, cur * K, (cur + 1) * K)
-            chunk.bind_res_rows(1, out["Z"], k0, k0 + K)
-            for i, k in enumerate(("Y", "O", "U", "S", "K"), start=2):
-                chunk.bind_res_rows(i, out[k], k0 * P, (k0 + K) * P)
-            for i, k in enumerate(("F", "M", "dom"), start=7):
-                chunk.bind_res_rows(i, out[k], k0, k0 + K)
-            if isinstance(chunk, _NativeCaller):  # the compiled chunk's eleventh result
-                chunk.bind_res_rows(10, out["quiet"], k0, k0 + K)
             chunk()
             if stopped is not None and stopped(out, (k0 + K) * P):
                 out["rows"] = (k0 + K) * P

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ctypes
 import weakref
+from collections.abc import Sequence
 from pathlib import Path
 
 import casadi as ca
@@ -35,6 +36,15 @@ class _BufferCaller:
 
     def bind_res_rows(self, i: int, a: np.ndarray, start: int, stop: int) -> None:
         self.bind_res(i, a[start:stop])
+
+    def stepped_rows(self, args: Sequence[tuple[int, np.ndarray, int]], results: Sequence[tuple[int, np.ndarray, int]]):
+        """See :meth:`_NativeCaller.stepped_rows` (here: one bind per slot)."""
+        def bind(j: int) -> None:
+            for i, a, n in args:
+                self.bind_arg_rows(i, a, j * n, (j + 1) * n)
+            for i, a, n in results:
+                self.bind_res_rows(i, a, j * n, (j + 1) * n)
+        return bind
 
     def __call__(self) -> None:
         self._ev()
@@ -69,6 +79,10 @@ class _NativeCaller:
         self._res = (ct.c_void_p * max(n_res, 1))()
         self._iw = np.zeros(max(n_iw, 1), dtype=native.np_int)
         self._w = np.zeros(max(n_w, 1))
+        self._iw_address, self._w_address = self._iw.ctypes.data, self._w.ctypes.data  # read once: microseconds each
+        # the pointer arrays as NumPy views: stepped_rows writes many slots in one vector operation
+        self._arg_view = np.frombuffer(self._arg, dtype=np.uintp)
+        self._res_view = np.frombuffer(self._res, dtype=np.uintp)
         self._keep: dict[tuple[str, int], np.ndarray] = {}
         self._base: dict[tuple[str, int], tuple[np.ndarray, int]] = {}  # slot -> (array, its address): bound rows
         checkout, release = getattr(lib, f"{name}_checkout"), getattr(lib, f"{name}_release")
@@ -103,6 +117,32 @@ class _NativeCaller:
         """Rows ``start:stop`` of the C-contiguous array ``a`` as result ``i`` (``a`` is kept alive)."""
         self._res[i] = self._row_address(("r", i), a, start)
 
+    def stepped_rows(self, args: Sequence[tuple[int, np.ndarray, int]], results: Sequence[tuple[int, np.ndarray, int]]):
+        """A binder of rows that advance by a fixed count a step: ``args`` and ``results`` list
+        (slot, C-contiguous array, rows per step); ``bind(j)`` binds rows ``j n .. (j + 1) n`` of
+        each array to its slot, as ``bind_arg_rows``/``bind_res_rows`` would, in two vector writes
+        (a chunked run binds thirteen slots a chunk: a third of its Python time was those calls).
+        The arrays are kept alive with the caller until a slot is bound again."""
+        views, slots, bases, steps = [], [], [], []
+        for kind, items in (("a", args), ("r", results)):
+            idx = np.array([i for i, _, _ in items], dtype=np.intp)
+            for i, a, n in items:
+                if not a.flags.c_contiguous:
+                    raise QuadloadError("rows can only be bound from a C-contiguous array")
+                self._keep[kind, i] = a
+                self._base.pop((kind, i), None)  # the row-address cache of that slot no longer holds
+            base = np.array([a.ctypes.data for _, a, _ in items], dtype=np.uintp)
+            step = np.array([n * a.strides[0] for _, a, n in items], dtype=np.uintp)
+            views.append(self._arg_view if kind == "a" else self._res_view)
+            slots.append(idx)
+            bases.append(base)
+            steps.append(step)
+
+        def bind(j: int) -> None:
+            for view, idx, base, step in zip(views, slots, bases, steps):
+                view[idx] = base + step * np.uintp(j)
+        return bind
+
     def __call__(self) -> None:
-        if self._fn(self._arg, self._res, self._iw.ctypes.data, self._w.ctypes.data, self._mem):
+        if self._fn(self._arg, self._res, self._iw_address, self._w_address, self._mem):
             raise QuadloadError("the compiled closed loop returned an error")

@@ -221,10 +221,12 @@ def record_rows(out: dict, stop: _Stop, P: int, controller) -> dict[str, np.ndar
     # otherwise hold the whole horizon's arrays alive
     rows = (lambda a: a[:k]) if 2 * k > len(out["Y"]) else (lambda a: a[:k].copy())
     Y, O, Uc, S_in, Kin = rows(out["Y"]), rows(out["O"]), rows(out["U"]), rows(out["S"]), rows(out["K"])
-    per = np.arange(k) // P
-    Fc = out["F"][per]
+    # row r holds period r // P's values: each period's row repeated P times (the logged columns
+    # picked on the periods' rows first, a fifth of the rows)
+    n_per = -(-k // P)
+    Fc = np.repeat(out["F"][:n_per], P, axis=0)[:k]
     log_idx = [controller.z_names.index(s) for s in controller.signal_names]
-    S_ctl = out["Z"][per][:, log_idx]
+    S_ctl = np.repeat(out["Z"][:n_per][:, log_idx], P, axis=0)[:k]
     last = stop.last
     if stop.kind != "plant":
         # the stopping row keeps the commands in force (zero-order hold), as the reference does
