@@ -1,5 +1,5 @@
 """The campaign summary's vectorised pieces against the straightforward computations they
-replaced, at seeded and generated inputs: settling per axis, the effort integrand's order, each
+replaced, at seeded and generated inputs: the effort integrand's order, each
 constraint's worst margin with NaN and infinite margins, and the compiled chunk's row binding."""
 
 import math
@@ -9,25 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from toolkit.simulation.metrics import settle_time, settle_times
 from verification import constraints
 from verification.summary import sample_performance
-
-
-@given(arrays(np.float64, st.tuples(st.integers(1, 60), st.just(3)), elements=st.floats(-3, 3)),
-       arrays(np.float64, 3, elements=st.floats(0.0, 2.0)))
-@settings(max_examples=200, deadline=None)
-def test_settle_times_are_settle_time_per_axis(err, band):
-    t = np.arange(err.shape[0]) * 0.01
-    assert settle_times(t, err, band) == [settle_time(t, err[:, i], band[i]) for i in range(3)]
-
-
-def test_settle_times_edge_rows():
-    t = np.arange(5) * 0.5
-    err = np.zeros((5, 3))
-    err[4, 0] = 1.0  # outside at the last row: never settles
-    err[0, 1] = 1.0  # outside at the first row only: settles at the second
-    assert settle_times(t, err, np.full(3, 0.1)) == [None, 0.5, 0.0]
 
 
 def test_effort_is_the_old_integrand_at_seeded_commands():
@@ -89,10 +72,35 @@ def test_stepped_rows_bind_what_the_row_calls_bind():
     lib = _NativeLibrary(loop.artifact.path, loop.artifact.prefix)
     a, b = _NativeCaller(lib, "chunk"), _NativeCaller(lib, "chunk")
     X, Y = np.zeros((400, 6)), np.zeros((90, 2))
-    bind = a.stepped_rows([(2, X, 40), (4, Y, 9)], [(3, X, 20)])
+    bind = a.stepped_rows([(2, X, 40), (4, Y, 9)], [(3, X, 20)], 10)
     for j in (0, 1, 7):
         bind(j)
         b.bind_arg_rows(2, X, 40 * j, 40 * (j + 1))
         b.bind_arg_rows(4, Y, 9 * j, 9 * (j + 1))
         b.bind_res_rows(3, X, 20 * j, 20 * (j + 1))
         assert [a._arg[i] for i in (2, 4)] == [b._arg[i] for i in (2, 4)] and a._res[3] == b._res[3]
+
+
+def test_row_margins_box_columns_are_box_margins():
+    """multibody_row_margins' barrier columns, written column by column, against box_margins of
+    the (N, 3) positions at once (a strided view, as a record's observation rows give it)."""
+    rng = np.random.default_rng(5)
+    O = rng.normal(size=(501, 12))
+    R_b, k_c = O[:, 2:5], (0.7, 1.1, 0.4)
+    demand = rng.normal(size=(501, 4)) + 3.0
+    m = constraints.multibody_row_margins(R_b, O[:, 5], O[:, 6], {}, O[:, 7], demand, k_c, 6.0)
+    expected = constraints.box_margins(R_b, k_c)
+    assert np.array_equal(m[:, :3].view(np.uint64), np.ascontiguousarray(expected).view(np.uint64))
+
+
+def test_guided_batches_cover_the_indices_in_order_shrinking():
+    from verification.campaign import guided_batches
+
+    for n, workers in ((0, 2), (1, 2), (7, 1), (256, 2), (1000, 3), (100_000, 2)):
+        idx = list(range(5, 5 + n))
+        batches = guided_batches(idx, workers)
+        assert [i for b in batches for i in b] == idx
+        sizes = [len(b) for b in batches]
+        assert all(1 <= s <= 64 for s in sizes) and sizes == sorted(sizes, reverse=True)
+        if n >= 8 * workers:
+            assert sizes[0] == min(64, n // (4 * workers)) and sizes[-1] == 1

@@ -457,22 +457,35 @@ def evaluate_indices(spec: CampaignSpec, indices: Sequence[int]) -> list[dict]:
     return [evaluate_index(spec, i) for i in indices]
 
 
+def guided_batches(indices: Sequence[int], workers: int, largest: int = 64) -> list[list[int]]:
+    """``indices`` in order, in batches each about a quarter of one worker's share of what is left
+    (at most ``largest``, at least 1): guided self-scheduling. Batches of one fixed size left the
+    workers' last tasks ending up to a whole batch apart; here the last ones are single samples
+    (256 samples on 2 workers: 38 batches, 32 samples first, the last 15 of one)."""
+    out, k, n = [], 0, len(indices)
+    while k < n:
+        size = max(1, min(largest, (n - k) // (4 * max(1, workers))))
+        out.append(list(indices[k:k + size]))
+        k += size
+    return out
+
+
 def run_dask(spec: CampaignSpec, client, indices: Sequence[int] | None = None, retries: int = 2,
              progress: Callable[[int, int], None] | None = None, batch: int | None = None, sink: Sink | None = None,
              keep: bool = True) -> list[dict]:
     """Evaluate on a Dask cluster; a task whose worker dies is retried (Dask reschedules it), and
     the results equal :func:`run_serial`'s for the same spec (every sample replays from its index).
-    Samples go out in batches of ``batch`` (default: about four tasks per worker); each result
-    goes to ``sink`` as it arrives. ``keep=False`` returns nothing (results only reach the sink:
+    Samples go out in batches of ``batch`` samples, or (default) in :func:`guided_batches`; each
+    result goes to ``sink`` as it arrives. ``keep=False`` returns nothing (results only reach the sink:
     memory stays bounded for any campaign size)."""
     from dask.distributed import as_completed  # start-up: as in connect()
 
     spec.validate()
     indices = list(range(spec.samples)) if indices is None else list(indices)
     if batch is None:
-        workers = max(1, len(client.scheduler_info().get("workers", {})))
-        batch = max(1, min(64, len(indices) // (4 * workers)))
-    chunks = [indices[k:k + batch] for k in range(0, len(indices), batch)]
+        chunks = guided_batches(indices, max(1, len(client.scheduler_info().get("workers", {}))))
+    else:
+        chunks = [indices[k:k + batch] for k in range(0, len(indices), batch)]
     results: dict[int, dict] = {}
     done = 0
     # a bounded number of tasks in flight: the scheduler holds few futures, memory stays flat

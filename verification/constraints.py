@@ -102,7 +102,12 @@ def multibody_row_margins(R_b: np.ndarray, alpha: np.ndarray, beta: np.ndarray, 
     n = R_b.shape[0]
     names = multibody_names(bounds)
     out = np.empty((n, len(names)), order="F")
-    out[:, :len(BOX)] = box_margins(R_b, k_c, corridor)
+    if corridor is None:  # column by column: NumPy takes three times as long over a strided (N, 3) view
+        k_c = np.asarray(k_c, dtype=float)
+        for i in range(len(BOX)):
+            out[:, i] = box_margin(R_b[:, i], k_c[i])
+    else:
+        out[:, :len(BOX)] = box_margins(R_b, k_c, corridor)
     out[:, len(BOX)] = math.pi / 2 - np.abs(alpha)
     out[:, len(BOX) + 1] = math.pi / 2 - np.abs(beta)
     j = len(BOX) + len(SWING)

@@ -18,7 +18,7 @@ from collections import Counter
 import numpy as np
 
 from toolkit.model.layouts import DESIGN
-from toolkit.simulation.metrics import POSITION_BAND_FLOOR_M, POSITION_BAND_FRACTION, settle_times
+from toolkit.simulation.metrics import POSITION_BAND_FLOOR_M, POSITION_BAND_FRACTION, settle_time
 from verification import constraints
 from verification.stats import clopper_pearson
 
@@ -38,7 +38,7 @@ def sample_performance(t, R_b, alpha, beta, F, set_point, start, hover_force: fl
     |F - (M+m) g e3|^2 dt [N^2 s]."""
     step = np.asarray(set_point) - np.asarray(start)
     band = np.maximum(POSITION_BAND_FRACTION * np.abs(step), POSITION_BAND_FLOOR_M)
-    settle = settle_times(t, np.asarray(R_b) - np.asarray(set_point), band) if len(t) else [None]
+    settle = [settle_time(t, R_b[:, i] - set_point[i], band[i]) for i in range(3)] if len(t) else [None]
     F = np.asarray(F)
     # |F - (M+m) g e3|^2 summed x, y, then z (in that order: the integrand's value to the bit), column by column
     effort = float(np.trapezoid((F[:, 0] ** 2 + F[:, 1] ** 2) + (F[:, 2] - hover_force) ** 2, t)) if len(t) > 1 else 0.0

@@ -429,7 +429,7 @@ CASADI_SYMBOL_EXPORT void chunk_release(int mem) {{ (void) mem; }}
         res_rows = ([(1, out["Z"], K)] + [(i, out[k], K * P) for i, k in enumerate(("Y", "O", "U", "S", "K"), start=2)]
                     + [(i, out[k], K) for i, k in enumerate(("F", "M", "dom"), start=7)]
                     + ([(10, out["quiet"], K)] if isinstance(chunk, _NativeCaller) else []))
-        bind_chunk = chunk.stepped_rows(per_row, res_rows)
+        bind_chunk = chunk.stepped_rows(per_row, res_rows, q)
         for j in range(q):
             k0 = j * K
             if deadline is not None and time.perf_counter() > deadline:

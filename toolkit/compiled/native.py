@@ -37,7 +37,8 @@ class _BufferCaller:
     def bind_res_rows(self, i: int, a: np.ndarray, start: int, stop: int) -> None:
         self.bind_res(i, a[start:stop])
 
-    def stepped_rows(self, args: Sequence[tuple[int, np.ndarray, int]], results: Sequence[tuple[int, np.ndarray, int]]):
+    def stepped_rows(self, args: Sequence[tuple[int, np.ndarray, int]], results: Sequence[tuple[int, np.ndarray, int]],
+                     steps: int):
         """See :meth:`_NativeCaller.stepped_rows` (here: one bind per slot)."""
         def bind(j: int) -> None:
             for i, a, n in args:
@@ -117,30 +118,31 @@ class _NativeCaller:
         """Rows ``start:stop`` of the C-contiguous array ``a`` as result ``i`` (``a`` is kept alive)."""
         self._res[i] = self._row_address(("r", i), a, start)
 
-    def stepped_rows(self, args: Sequence[tuple[int, np.ndarray, int]], results: Sequence[tuple[int, np.ndarray, int]]):
+    def stepped_rows(self, args: Sequence[tuple[int, np.ndarray, int]], results: Sequence[tuple[int, np.ndarray, int]],
+                     steps: int):
         """A binder of rows that advance by a fixed count a step: ``args`` and ``results`` list
-        (slot, C-contiguous array, rows per step); ``bind(j)`` binds rows ``j n .. (j + 1) n`` of
-        each array to its slot, as ``bind_arg_rows``/``bind_res_rows`` would, in two vector writes
-        (a chunked run binds thirteen slots a chunk: a third of its Python time was those calls).
-        The arrays are kept alive with the caller until a slot is bound again."""
-        views, slots, bases, steps = [], [], [], []
-        for kind, items in (("a", args), ("r", results)):
-            idx = np.array([i for i, _, _ in items], dtype=np.intp)
-            for i, a, n in items:
+        (slot, C-contiguous array, rows per step); ``bind(j)`` (0 <= j < ``steps``) binds rows
+        ``j n .. (j + 1) n`` of each array to its slot, as ``bind_arg_rows``/``bind_res_rows`` would,
+        from a table of every step's addresses made here: one vector write per kind (a chunked run
+        binds thirteen slots a chunk; those calls were a third of its Python time). The arrays are
+        kept alive with the caller until a slot is bound again."""
+        writes = []
+        for kind, items, view in (("a", args, self._arg_view), ("r", results, self._res_view)):
+            if not items:
+                continue
+            for i, a, _ in items:
                 if not a.flags.c_contiguous:
                     raise QuadloadError("rows can only be bound from a C-contiguous array")
                 self._keep[kind, i] = a
                 self._base.pop((kind, i), None)  # the row-address cache of that slot no longer holds
             base = np.array([a.ctypes.data for _, a, _ in items], dtype=np.uintp)
             step = np.array([n * a.strides[0] for _, a, n in items], dtype=np.uintp)
-            views.append(self._arg_view if kind == "a" else self._res_view)
-            slots.append(idx)
-            bases.append(base)
-            steps.append(step)
+            table = base + np.arange(max(steps, 0), dtype=np.uintp)[:, None] * step  # (steps, slots)
+            writes.append((view, np.array([i for i, _, _ in items], dtype=np.intp), table))
 
         def bind(j: int) -> None:
-            for view, idx, base, step in zip(views, slots, bases, steps):
-                view[idx] = base + step * np.uintp(j)
+            for view, idx, table in writes:
+                view[idx] = table[j]
         return bind
 
     def __call__(self) -> None:

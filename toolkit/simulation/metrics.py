@@ -51,21 +51,6 @@ def settle_time(t: np.ndarray, err: np.ndarray, band: float) -> float | None:
     return float(t[k]) if k < t.size else None
 
 
-def settle_times(t: np.ndarray, err: np.ndarray, band: np.ndarray) -> list[float | None]:
-    """:func:`settle_time` of each column of ``err`` (N, k) with its ``band`` (k,), in one pass over
-    the rows: the last row outside the band found from the end."""
-    outside = np.abs(err) > band
-    n, out = outside.shape[0], []
-    for i in range(outside.shape[1]):
-        col = outside[:, i]
-        last = n - 1 - int(np.argmax(col[::-1]))  # the last True (n - 1 when there is none)
-        if not col[last]:
-            out.append(float(t[0]))
-        else:
-            out.append(float(t[last + 1]) if last + 1 < t.size else None)
-    return out
-
-
 def _integral(t: np.ndarray, y: np.ndarray) -> float:
     return float(np.trapezoid(y, t)) if t.size > 1 else 0.0
 
