@@ -205,3 +205,55 @@ def test_compile_jobs_reads_the_environment(monkeypatch):
         codegen.compile_jobs()
     monkeypatch.delenv("QUADLOAD_COMPILE_JOBS")
     assert codegen.compile_jobs() == len(os.sched_getaffinity(0))
+
+
+def test_two_processes_asking_for_one_artifact_compile_it_once(tmp_path):
+    """Two processes request the same artifact at once: one compiler runs, the other process waits
+    for it and loads the same library (cached), and no lock file stays in the cache."""
+    log = tmp_path / "compiles.log"
+    cc = _fake_compiler(tmp_path, f"""
+        with open({str(log)!r}, "a") as f:
+            f.write("compile\\n")
+        time.sleep(4)  # longer than the other process takes to start and ask
+        out = argv[argv.index("-o") + 1]
+        open(out, "wb").write(b"library")
+        """)
+    child = textwrap.dedent(f"""
+        import casadi as ca, sys
+        from pathlib import Path
+        from toolkit import codegen
+        x = ca.SX.sym("x")
+        art = codegen.compile_functions([ca.Function("lock_probe", [x], [ca.sin(x)])], "lock_probe",
+                                        Path({str(tmp_path / "cache")!r}), compiler={cc!r})
+        print(art.compiled, art.cached, art.path.read_bytes().decode())
+        """)
+    import subprocess
+    procs = [subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
+    lines = sorted(o[0].split() for o in outs)
+    assert lines == [["True", "False", "library"], ["True", "True", "library"]]  # one compiled, one loaded
+    assert log.read_text().count("compile") == 1
+    cache = tmp_path / "cache"
+    assert len(list(cache.glob("*.so"))) == 1 and not list(cache.glob(".*"))
+
+
+def test_the_artifact_lock_excludes_and_leaves_no_file(tmp_path):
+    lock = tmp_path / ".x.lock"
+    inside, overlaps = [], []
+
+    def hold(k):
+        with codegen.artifact_lock(lock):
+            if inside:
+                overlaps.append(k)
+            inside.append(k)
+            time.sleep(0.05)
+            inside.remove(k)
+
+    threads = [threading.Thread(target=hold, args=(k,)) for k in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert overlaps == [] and not lock.exists()

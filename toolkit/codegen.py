@@ -33,7 +33,9 @@ compiled closed loop, the NMPC and the tuning share.
   (``$QUADLOAD_COMPILE_JOBS``, else the usable cores), then linked: the same results to the bit.
 * **writing**: the library is compiled to a temporary file beside its final name and renamed
   into place: a crash or Ctrl-C (the compilers are killed first) never leaves a half-written
-  library; concurrent workers write the same bytes.
+  library. One process compiles an artifact at a time (:func:`artifact_lock`, a ``flock`` on a
+  file the holder removes): a second process asking for it (another Dask worker, the demo's
+  background compiles) waits and loads the first one's library instead of compiling it again.
 * **fallback**: no compiler, or a failed compile: one warning line on stderr (once per process and
   message), then the Functions run uncompiled on CasADi's virtual machine (same answers, slower).
 * **progress**: a compile (not a cache hit) writes one line on stderr, ``quadload: compiling <stem>
@@ -63,6 +65,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+
+try:
+    import fcntl
+except ImportError:  # not on Windows: artifact_lock then does nothing
+    fcntl = None
 
 import casadi as ca
 
@@ -285,63 +292,117 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
     except OSError as exc:
         reason = f"cache directory {directory} is not writable ({exc.strerror or exc})"
         return fallback(reason, f"{reason}: {stem} runs uncompiled on CasADi's virtual machine (slower)")
-    t_cc = time.perf_counter()
-    progress = show_progress()
-    if progress:
-        print(f"quadload: compiling {stem} ({' '.join(cmd)}) ...", end="", file=sys.stderr, flush=True)
-    with tempfile.TemporaryDirectory(dir=directory, prefix=f".{stem}-") as tmp:
-        c_file = f"{prefix}.c"
-        cg = ca.CodeGenerator(c_file, {"with_header": False})
-        for fn in _with_derivatives(functions, jacobians, reverses):
-            cg.add(fn)
-        cg.generate(tmp + os.sep)
-        source = (Path(tmp) / c_file).read_text()
-        flags = list(cflags)
-        if prelude:  # before the generated file (and before each of its units)
-            (Path(tmp) / "quadload_prelude.h").write_text(prelude)
-            flags = ["-include", str(Path(tmp) / "quadload_prelude.h"), *flags]
-        units = split_units(source, UNIT_BYTES, extra_c) if len(source) > SPLIT_BYTES else None
-        partial = Path(tmp) / "out.so"
-        if units is None:  # one unit: the file as generated, extra_c at its end
-            if extra_c:
-                with open(Path(tmp) / c_file, "a") as f:
-                    f.write("\n" + extra_c)
-            steps = [[[*cmd, *flags, str(Path(tmp) / c_file), "-o", str(partial), "-lm"]]]
-        else:  # the units side by side (gcc runs one core each), then one link
-            objects = []
-            for u, text in enumerate(units):
-                (Path(tmp) / f"{prefix}_u{u}.c").write_text(text)
-                objects.append(str(Path(tmp) / f"{prefix}_u{u}.o"))
-            # units without -fno-semantic-interposition: with it, the functions a unit exports to the others
-            # become inlinable in their own unit and a split loop's trajectory moved by 4e-14 (Case 3, proposed)
-            # from the whole file's, which it equals without it (tests/test_codegen_units.py)
-            compile_only = [f for f in flags if f not in ("-shared", "-fno-semantic-interposition")]
-            largest_first = sorted(range(len(units)), key=lambda u: -len(units[u]))  # the longest compiles start first
-            steps = [[[*cmd, *compile_only, "-c", str(Path(tmp) / f"{prefix}_u{u}.c"), "-o", objects[u]] for u in largest_first],
-                     [[*cmd, *cflags, *objects, "-o", str(partial), "-lm"]]]  # linking: no prelude
-        res, reason = None, ""
-        deadline = time.perf_counter() + 900
+    # one compiler per artifact across processes: a second one (a Dask worker, the demo's prefetch) waits,
+    # then loads what the first wrote
+    with artifact_lock(directory / f".{prefix}.lock"):
+        if so.is_file():
+            return Artifact(so, key, prefix, 0.0, time.perf_counter() - t0, True)
+        t_cc = time.perf_counter()
+        progress = show_progress()
+        if progress:
+            print(f"quadload: compiling {stem} ({' '.join(cmd)}) ...", end="", file=sys.stderr, flush=True)
+        with tempfile.TemporaryDirectory(dir=directory, prefix=f".{stem}-") as tmp:
+            c_file = f"{prefix}.c"
+            cg = ca.CodeGenerator(c_file, {"with_header": False})
+            for fn in _with_derivatives(functions, jacobians, reverses):
+                cg.add(fn)
+            cg.generate(tmp + os.sep)
+            source = (Path(tmp) / c_file).read_text()
+            flags = list(cflags)
+            if prelude:  # before the generated file (and before each of its units)
+                (Path(tmp) / "quadload_prelude.h").write_text(prelude)
+                flags = ["-include", str(Path(tmp) / "quadload_prelude.h"), *flags]
+            units = split_units(source, UNIT_BYTES, extra_c) if len(source) > SPLIT_BYTES else None
+            partial = Path(tmp) / "out.so"
+            if units is None:  # one unit: the file as generated, extra_c at its end
+                if extra_c:
+                    with open(Path(tmp) / c_file, "a") as f:
+                        f.write("\n" + extra_c)
+                steps = [[[*cmd, *flags, str(Path(tmp) / c_file), "-o", str(partial), "-lm"]]]
+            else:  # the units side by side (gcc runs one core each), then one link
+                objects = []
+                for u, text in enumerate(units):
+                    (Path(tmp) / f"{prefix}_u{u}.c").write_text(text)
+                    objects.append(str(Path(tmp) / f"{prefix}_u{u}.o"))
+                # units without -fno-semantic-interposition: with it, the functions a unit exports to the others
+                # become inlinable in their own unit and a split loop's trajectory moved by 4e-14 (Case 3, proposed)
+                # from the whole file's, which it equals without it (tests/test_codegen_units.py)
+                compile_only = [f for f in flags if f not in ("-shared", "-fno-semantic-interposition")]
+                largest_first = sorted(range(len(units)), key=lambda u: -len(units[u]))  # the longest compiles start first
+                steps = [[[*cmd, *compile_only, "-c", str(Path(tmp) / f"{prefix}_u{u}.c"), "-o", objects[u]] for u in largest_first],
+                         [[*cmd, *cflags, *objects, "-o", str(partial), "-lm"]]]  # linking: no prelude
+            res, reason = None, ""
+            deadline = time.perf_counter() + 900
+            try:
+                for argvs in steps:
+                    results = _run_all_with_progress(argvs, f"compiling {stem} (once; cached in {directory})",
+                                                     timeout=deadline - time.perf_counter(), jobs=compile_jobs())
+                    res = next((r for r in results if r.returncode != 0), results[0])
+                    if res.returncode != 0:
+                        break
+            except (OSError, subprocess.SubprocessError) as exc:
+                res, reason = None, f"'{' '.join(cmd)}' failed ({exc})"
+            if res is not None and res.returncode != 0:
+                reason = f"'{' '.join(cmd)}' failed: {(res.stderr.strip().splitlines() or ['no message'])[0]}"
+            if res is None or res.returncode != 0:
+                if progress:
+                    print(" failed", file=sys.stderr, flush=True)
+                return fallback(reason, f"compiling {stem}: {reason}; it runs uncompiled on CasADi's virtual machine (slower)")
+            os.chmod(partial, 0o755)  # readable by other users of a shared cache
+            os.replace(partial, so)  # whole or not at all
+        compile_s = time.perf_counter() - t_cc
+        if progress:
+            print(f" {compile_s:.1f} s", file=sys.stderr, flush=True)
+        return Artifact(so, key, prefix, compile_s, time.perf_counter() - t0, False)
+
+
+@contextlib.contextmanager
+def artifact_lock(path: Path, timeout_s: float = 960.0):
+    """An exclusive lock held by one process (and one thread) at a time: ``flock`` on ``path``, which
+    the holder removes when it lets go (no file stays behind). A waiter that locked a file its holder
+    had already removed locks the new one instead (the inode test below), so two processes never hold
+    it together. Past ``timeout_s`` of waiting (a compile's own limit is 900 s) it goes on without the
+    lock: two compilers then write the same bytes, each renamed into place whole. Ctrl-C stops the wait."""
+    if fcntl is None:  # no flock on this platform: compile side by side, as before
+        yield
+        return
+    deadline = time.monotonic() + timeout_s
+    fd = None
+    while fd is None:
         try:
-            for argvs in steps:
-                results = _run_all_with_progress(argvs, f"compiling {stem} (once; cached in {directory})",
-                                                 timeout=deadline - time.perf_counter(), jobs=compile_jobs())
-                res = next((r for r in results if r.returncode != 0), results[0])
-                if res.returncode != 0:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError:  # a cache directory this process cannot write: no lock (the compile reports it)
+            yield
+            return
+        try:
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                     break
-        except (OSError, subprocess.SubprocessError) as exc:
-            res, reason = None, f"'{' '.join(cmd)}' failed ({exc})"
-        if res is not None and res.returncode != 0:
-            reason = f"'{' '.join(cmd)}' failed: {(res.stderr.strip().splitlines() or ['no message'])[0]}"
-        if res is None or res.returncode != 0:
-            if progress:
-                print(" failed", file=sys.stderr, flush=True)
-            return fallback(reason, f"compiling {stem}: {reason}; it runs uncompiled on CasADi's virtual machine (slower)")
-        os.chmod(partial, 0o755)  # readable by other users of a shared cache
-        os.replace(partial, so)  # whole or not at all
-    compile_s = time.perf_counter() - t_cc
-    if progress:
-        print(f" {compile_s:.1f} s", file=sys.stderr, flush=True)
-    return Artifact(so, key, prefix, compile_s, time.perf_counter() - t0, False)
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        os.close(fd)
+                        yield
+                        return
+                    time.sleep(0.05)
+            try:
+                live = os.stat(path)
+            except FileNotFoundError:
+                live = None
+            mine = os.fstat(fd)
+            if live is None or (live.st_ino, live.st_dev) != (mine.st_ino, mine.st_dev):
+                os.close(fd)  # the previous holder removed the file we locked: lock the current one
+                fd = None
+        except BaseException:
+            if fd is not None:
+                os.close(fd)
+            raise
+    try:
+        yield
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
+        os.close(fd)
 
 
 def _run_with_progress(argv: list[str], label: str, timeout: float) -> subprocess.CompletedProcess:
