@@ -49,6 +49,7 @@ import contextlib
 import ctypes
 import ctypes.util
 import hashlib
+import importlib
 import math
 import os
 import platform
@@ -66,11 +67,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-try:
-    import fcntl
-except ImportError:  # not on Windows: artifact_lock then does nothing
-    fcntl = None
-
 import casadi as ca
 
 from toolkit.errors import QuadloadError, warn_once
@@ -79,6 +75,8 @@ from toolkit.progress import bar as progress_bar
 from toolkit.progress import mode as progress_mode
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+# flock, for artifact_lock (POSIX only: on Windows the lock does nothing)
+fcntl = None if sys.platform == "win32" else importlib.import_module("fcntl")
 CACHE_ENV, COMPILER_ENV = "QUADLOAD_CACHE", "QUADLOAD_CC"
 DEFAULT_CACHE = REPO_ROOT / ".cache" / "quadload"
 CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-semantic-interposition", "-fPIC", "-shared")
