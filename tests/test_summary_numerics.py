@@ -81,16 +81,17 @@ def test_stepped_rows_bind_what_the_row_calls_bind():
         assert [a._arg[i] for i in (2, 4)] == [b._arg[i] for i in (2, 4)] and a._res[3] == b._res[3]
 
 
-def test_row_margins_box_columns_are_box_margins():
-    """multibody_row_margins' barrier columns, written column by column, against box_margins of
-    the (N, 3) positions at once (a strided view, as a record's observation rows give it)."""
+def test_row_margins_box_columns_are_k_c_less_the_absolute_position():
+    """box_margins (column by column) and multibody_row_margins' barrier columns against
+    k_c - |R_b| of the (N, 3) positions at once (a strided view, as a record's observation rows give it)."""
     rng = np.random.default_rng(5)
     O = rng.normal(size=(501, 12))
     R_b, k_c = O[:, 2:5], (0.7, 1.1, 0.4)
     demand = rng.normal(size=(501, 4)) + 3.0
     m = constraints.multibody_row_margins(R_b, O[:, 5], O[:, 6], {}, O[:, 7], demand, k_c, 6.0)
-    expected = constraints.box_margins(R_b, k_c)
-    assert np.array_equal(m[:, :3].view(np.uint64), np.ascontiguousarray(expected).view(np.uint64))
+    expected = np.ascontiguousarray(np.asarray(k_c) - np.abs(R_b)).view(np.uint64)
+    assert np.array_equal(np.ascontiguousarray(m[:, :3]).view(np.uint64), expected)
+    assert np.array_equal(np.ascontiguousarray(constraints.box_margins(R_b, k_c)).view(np.uint64), expected)
 
 
 def test_guided_batches_cover_the_indices_in_order_shrinking():

@@ -69,12 +69,19 @@ def _z_margins(z_of, bounds, n: int) -> np.ndarray:
     return out
 
 
-def box_margins(R_b: np.ndarray, k_c, corridor=None) -> np.ndarray:
+def box_margins(R_b: np.ndarray, k_c, corridor=None, out: np.ndarray | None = None) -> np.ndarray:
     """(N, 3) barrier margins: k_c - |R_b| (the set point's box), or min(R_b - lo, hi - R_b) with
-    ``corridor`` = (lo, hi) rows, the corridor box at each row's time."""
-    if corridor is None:
-        return box_margin(R_b, k_c)
-    return corridor_margin(R_b, corridor[0], corridor[1])
+    ``corridor`` = (lo, hi) rows, the corridor box at each row's time; into ``out`` (N, 3) when
+    given (a column-major margins array's first columns), else a new array."""
+    R_b = np.asarray(R_b)
+    out = np.empty(R_b.shape, order="F") if out is None else out
+    if corridor is None:  # column by column: NumPy takes three times as long over a strided (N, 3) view
+        k_c = np.broadcast_to(np.asarray(k_c, dtype=float), (R_b.shape[1],))
+        for i in range(R_b.shape[1]):
+            out[:, i] = box_margin(R_b[:, i], k_c[i])
+    else:
+        out[...] = corridor_margin(R_b, corridor[0], corridor[1])
+    return out
 
 
 def multibody_margins(traj, k_c, thrust_max: float, bounds=(), corridor=None) -> np.ndarray:
@@ -102,12 +109,7 @@ def multibody_row_margins(R_b: np.ndarray, alpha: np.ndarray, beta: np.ndarray, 
     n = R_b.shape[0]
     names = multibody_names(bounds)
     out = np.empty((n, len(names)), order="F")
-    if corridor is None:  # column by column: NumPy takes three times as long over a strided (N, 3) view
-        k_c = np.asarray(k_c, dtype=float)
-        for i in range(len(BOX)):
-            out[:, i] = box_margin(R_b[:, i], k_c[i])
-    else:
-        out[:, :len(BOX)] = box_margins(R_b, k_c, corridor)
+    box_margins(R_b, k_c, corridor, out=out[:, :len(BOX)])
     out[:, len(BOX)] = math.pi / 2 - np.abs(alpha)
     out[:, len(BOX) + 1] = math.pi / 2 - np.abs(beta)
     j = len(BOX) + len(SWING)
