@@ -11,7 +11,7 @@ compiled closed loop, the NMPC and the tuning share.
   external functions, which ``-fPIC`` alone may not inline (a library loaded later could replace
   them); nothing replaces them here, so calls to them inline (a file cut into units, below, compiles
   without it: there it made the units' results differ from the whole file's). With :data:`MINMAX_PRELUDE` (below)
-  a 20 s multibody rollout's compiled loop ran in 0.87-0.91 of its time (``pid+cbf``, ``proposed``,
+  a 20 s multibody rollout's compiled loop ran in 0.87-0.92 of its time (``pid+cbf``, ``proposed``,
   ``pid``, the same numbers to the bit: ``python examples/compiled_flags.py``).
 * **fmax and fmin inline**: the helpers call C's ``fmax``/``fmin`` (a filtered law's CBF QP ~700
   times a control period), a call into libm each. :data:`MINMAX_PRELUDE`, included before the
