@@ -4,6 +4,7 @@ left in the cache when interrupted."""
 
 import ctypes
 import os
+import re
 import signal
 import sys
 import textwrap
@@ -228,23 +229,29 @@ def test_two_processes_asking_for_one_artifact_compile_it_once(tmp_path):
         print(art.compiled, art.cached, art.path.read_bytes().decode())
         """)
     import subprocess
-    procs = [subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    env = {**os.environ, "QUADLOAD_PROGRESS": "1"}
+    procs = [subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
              for _ in range(2)]
     outs = [p.communicate(timeout=120) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
     lines = sorted(o[0].split() for o in outs)
     assert lines == [["True", "False", "library"], ["True", "True", "library"]]  # one compiled, one loaded
     assert log.read_text().count("compile") == 1
+    # each says what it does: the compiler its compile, the waiter its wait (and for how long)
+    (compiler_err,), (waiter_err,) = ([o[1] for o in outs if o[0].split()[1] == flag] for flag in ("False", "True"))
+    assert re.search(r"quadload: compiling lock_probe \(.*\) \.\.\. [0-9.]+ s", compiler_err), compiler_err
+    assert re.search(r"quadload: waiting for another process compiling lock_probe \.\.\. [0-9.]+ s", waiter_err), waiter_err
+    assert "waiting" not in compiler_err
     cache = tmp_path / "cache"
     assert len(list(cache.glob("*.so"))) == 1 and not list(cache.glob(".*"))
 
 
 def test_the_artifact_lock_excludes_and_leaves_no_file(tmp_path):
     lock = tmp_path / ".x.lock"
-    inside, overlaps = [], []
+    inside, overlaps, waits = [], [], []
 
     def hold(k):
-        with codegen.artifact_lock(lock):
+        with codegen.artifact_lock(lock, on_wait=lambda: waits.append(k)):
             if inside:
                 overlaps.append(k)
             inside.append(k)
@@ -257,3 +264,7 @@ def test_the_artifact_lock_excludes_and_leaves_no_file(tmp_path):
     for t in threads:
         t.join()
     assert overlaps == [] and not lock.exists()
+    assert len(waits) == len(set(waits)) and 1 <= len(waits) <= 5  # once per waiter, never for a free lock
+    with codegen.artifact_lock(lock, on_wait=lambda: waits.append("free")):
+        pass
+    assert "free" not in waits

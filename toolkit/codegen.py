@@ -40,7 +40,9 @@ compiled closed loop, the NMPC and the tuning share.
   message), then the Functions run uncompiled on CasADi's virtual machine (same answers, slower).
 * **progress**: a compile (not a cache hit) writes one line on stderr, ``quadload: compiling <stem>
   (<compiler>) ...`` when it starts and its duration when it ends (a first NMPC build compiles for
-  a few seconds); only where stderr is a terminal, or ``$QUADLOAD_PROGRESS`` = 1 (0: never).
+  a few seconds); a process that finds another compiling the same artifact writes ``quadload:
+  waiting for another process compiling <stem> ...`` and how long it waited; only where stderr is
+  a terminal, or ``$QUADLOAD_PROGRESS`` = 1 (0: never).
 """
 
 from __future__ import annotations
@@ -62,7 +64,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -291,8 +293,17 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
         reason = f"cache directory {directory} is not writable ({exc.strerror or exc})"
         return fallback(reason, f"{reason}: {stem} runs uncompiled on CasADi's virtual machine (slower)")
     # one compiler per artifact across processes: a second one (a Dask worker, the demo's prefetch) waits,
-    # then loads what the first wrote
-    with artifact_lock(directory / f".{prefix}.lock"):
+    # then loads what the first wrote; the wait says so (a compile can take a minute)
+    waiting: list[float] = []
+
+    def announce_wait() -> None:
+        waiting.append(time.perf_counter())
+        if show_progress():
+            print(f"quadload: waiting for another process compiling {stem} ...", end="", file=sys.stderr, flush=True)
+
+    with artifact_lock(directory / f".{prefix}.lock", on_wait=announce_wait):
+        if waiting and show_progress():
+            print(f" {time.perf_counter() - waiting[0]:.1f} s", file=sys.stderr, flush=True)
         if so.is_file():
             return Artifact(so, key, prefix, 0.0, time.perf_counter() - t0, True)
         t_cc = time.perf_counter()
@@ -355,17 +366,18 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
 
 
 @contextlib.contextmanager
-def artifact_lock(path: Path, timeout_s: float = 960.0):
+def artifact_lock(path: Path, timeout_s: float = 960.0, on_wait: Callable[[], None] | None = None):
     """An exclusive lock held by one process (and one thread) at a time: ``flock`` on ``path``, which
     the holder removes when it lets go (no file stays behind). A waiter that locked a file its holder
     had already removed locks the new one instead (the inode test below), so two processes never hold
     it together. Past ``timeout_s`` of waiting (a compile's own limit is 900 s) it goes on without the
-    lock: two compilers then write the same bytes, each renamed into place whole. Ctrl-C stops the wait."""
+    lock: two compilers then write the same bytes, each renamed into place whole. Ctrl-C stops the wait.
+    ``on_wait`` is called once, when the lock is found held (a wait begins), and not at all otherwise."""
     if fcntl is None:  # no flock on this platform: compile side by side, as before
         yield
         return
     deadline = time.monotonic() + timeout_s
-    fd = None
+    fd, waited = None, False
     while fd is None:
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -378,6 +390,9 @@ def artifact_lock(path: Path, timeout_s: float = 960.0):
                     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                     break
                 except BlockingIOError:
+                    if not waited and on_wait is not None:
+                        on_wait()
+                    waited = True
                     if time.monotonic() > deadline:
                         os.close(fd)
                         yield
