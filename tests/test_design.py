@@ -125,8 +125,8 @@ def test_adjoint_sweep_equals_reverse_mode_through_the_whole_rollout(controller)
         C = go._C(theta)
         _, trajectories = go._case_values(theta, C)
         cases = list(range(C.shape[1]))
-        every = go._per_case(C, [(k, tuple(range(5))) for k in cases], trajectories)  # one sweep, five outputs
-        one_by_one = go._per_case(C, [(k, (j,)) for k in cases for j in range(5)], trajectories)  # five sweeps
+        every, _ = go._per_case(C, [(k, tuple(range(5))) for k in cases], trajectories)  # one sweep, five outputs
+        one_by_one, _ = go._per_case(C, [(k, (j,)) for k in cases for j in range(5)], trajectories)  # five sweeps
         for k in cases:
             for got in (every[k], np.vstack(one_by_one[5 * k:5 * k + 5])):
                 y0, z0, task = go._case_inputs[k]

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 import casadi as ca
@@ -62,7 +63,7 @@ from toolkit.compiled import get_loop
 from toolkit.compiled.native import _BufferCaller, _NativeCaller, _NativeLibrary
 from toolkit.errors import QuadloadError
 from toolkit.laws import make_controller, spec_of
-from toolkit.model.layouts import OBS
+from toolkit.model.layouts import OBS, Layout
 from toolkit.plant.inner_loop import INNER_OUT
 from toolkit.simulation.run import system_for
 from toolkit.simulation.stops import StopRules
@@ -84,7 +85,22 @@ N_OUT = 1 + len(KS_RHO)  # what a case's adjoint differentiates: J and the four 
 ONE_BY_ONE_UP_TO = 2
 # (measured, proposed, 20 s: one product 0.24 s of CPU, the Jacobian 0.45 s, the values 0.03 s)
 FD_STEP = 1e-6  # relative step of the central differences of c(theta) for laws not affine in their gains
-TASK_SIZE = 11  # a case's task input: R_d (3), k_c (3), hover force, the three weights, the nominal hover force
+# a case's task input: its set point and box [m], its plant's hover force [N] (the smoothed cost's effort),
+# the three weights, the nominal plant's hover force [N] (the exact cost's, as Objective.evaluate takes it)
+TASK = Layout("design_task", [("R_d", 3), ("k_c", 3), ("hover", 1), ("w_position", 1), ("w_swing", 1), ("w_effort", 1),
+                              ("hover_nominal", 1)])
+TASK_SIZE = TASK.size
+# what one period's graph computes as values only (no derivative is taken of them): the exact cost's
+# integrand summed over the period's rows, its first row's, the held force's effort term, the stop test
+# as a margin (> 0: no stop rule can fire) and a sum that is finite only if every entry is
+PERIOD_CHECK = Layout("design_period_check", [("integrand_sum", 1), ("first_integrand", 1), ("effort", 1), ("quiet", 1),
+                                              ("finite", 1)])
+# the same for the trajectory's last row (t = duration): its tracking integrand, stop margin and finiteness sum
+LAST_CHECK = Layout("design_last_check", [("tracking", 1), ("quiet", 1), ("finite", 1)])
+# one case's values (the compiled "Jgs" output): the smoothed J, the four worst values over time
+# (exact) and their soft minima, then the exact J, the stop margin and the finiteness sum
+CASE_VALUES = Layout("design_case_values", [("J", 1), ("exact", len(KS_RHO)), ("soft", len(KS_RHO)), ("J_exact", 1),
+                                            ("quiet", 1), ("finite", 1)])
 MASKED = 1e4  # a masked entry's value: above every real margin, and exp(-rho * 1e4) is 0 for every rho above
 
 
@@ -120,8 +136,8 @@ class GradientObjective:
             z0s.append(ctl0.z0)
             # the hover force of the case's plant (the graph's smoothed cost) and of the nominal one
             # (Objective.evaluate's exact cost takes its effort about the nominal hover force)
-            tasks.append(np.concatenate([sc0.task.set_point, sc0.task.k_c, [params.total_mass * params.gravity],
-                                         [system.params.total_mass * system.params.gravity]]))
+            tasks.append(dict(R_d=sc0.task.set_point, k_c=sc0.task.k_c, hover=params.total_mass * params.gravity,
+                              hover_nominal=system.params.total_mass * system.params.gravity))
         self._z0 = np.array(z0s)
         self.c0 = self.constants(theta0)
         self._G = self._affine_map(theta0) if self.affine else None
@@ -131,11 +147,11 @@ class GradientObjective:
         self._design = np.array([case.role == "design" for case in objective.cases], float)
         self._keep = np.array([[1.0 if case.role == "design" or name in SAFETY_CONSTRAINTS else 0.0 for case in objective.cases]
                                for name in KS_RHO])
-        weights = np.array([spec.weights["w_position"], spec.weights["w_swing"], spec.weights["w_effort"]])
+        weights = {name: spec.weights[name] for name in ("w_position", "w_swing", "w_effort")}
         # per case, the inputs that do not depend on theta (the weights are an input of the
         # compiled Functions: one artifact serves a whole Pareto sweep)
         self._case_inputs = [(np.ascontiguousarray(y0s[k], float), np.ascontiguousarray(self._z0[k], float).reshape(self._nz),
-                              np.ascontiguousarray(np.concatenate([tasks[k][:7], weights, tasks[k][7:]]), float))
+                              TASK.pack(**tasks[k], **weights))
                              for k in range(n_cases)]
         step, last, N = self._rollout_parts(self.loop, self._system, spec)
         self._N = N
@@ -146,8 +162,9 @@ class GradientObjective:
         y0, z0 = ca.MX.sym("y0", self.loop.ny), ca.MX.sym("z0", self.loop.nz)
         c, task = ca.MX.sym("c", self.loop.C.size), ca.MX.sym("task", TASK_SIZE)
         J_k, exact_k, soft_k, Y, Z, M, check_k = self.case_function(y0, z0, c, task)
-        fg = ca.Function(name, [y0, z0, c, task], [ca.vertcat(J_k, exact_k, soft_k, check_k), Y, Z, M], ["y0", "z0", "c", "task"],
-                         ["Jgs", "Y", "Z", "M"])
+        Jgs = ca.vertcat(J_k, exact_k, soft_k, check_k)  # CASE_VALUES
+        assert Jgs.numel() == CASE_VALUES.size
+        fg = ca.Function(name, [y0, z0, c, task], [Jgs, Y, Z, M], ["y0", "z0", "c", "task"], ["Jgs", "Y", "Z", "M"])
         # the adjoint for one output and for all five (one sweep for several outputs shares the
         # periods' recomputed forward passes; a case that needs only a few takes them one by one).
         # A single case needs all five always (each soft minimum over the cases is its own): no
@@ -236,14 +253,14 @@ class GradientObjective:
         return self.constants(np.asarray(theta, float))
 
     def _per_case(self, C: np.ndarray, jobs: list[tuple[int, object]], trajectories: list | None = None,
-                  alongside: list | None = None) -> list:
+                  alongside: Callable[[], object] | None = None) -> tuple[list, object]:
         """Case outputs at loop constants C (nc x cases), one per job (case k, what): "values":
         ((J, exact worst margins, soft minima) (9,), and the trajectory (Y, Z, M) the adjoint
         needs); a tuple of output indices (0: J, 1-4: the soft minima; 1 or all 5 of them):
         their derivatives d/dc (len x nc) by an adjoint sweep over ``trajectories[k]``. The jobs
-        run on :attr:`threads` threads, each with its own callers (work arrays); results in job
-        order. ``alongside``: [f], f() is called on this thread while the jobs run (its result
-        replaces f in the list): Python work that fills the core the jobs' tail leaves idle."""
+        run on :attr:`threads` threads, each with its own callers (work arrays). Returns the
+        results in job order and what ``alongside()`` returned (None without it): a function called
+        on this thread while the jobs run, Python work that fills the core the jobs' tail leaves idle."""
         C = np.asarray(C, float)
         out: list = [None] * len(jobs)
         # one queue of jobs for every thread (each takes the next when its last is done: the jobs
@@ -278,19 +295,19 @@ class GradientObjective:
                 else:
                     out[i] = res[0].reshape(fn.size2_out(0), fn.size1_out(0))  # (nc x D), column-major: rows of (D, nc)
 
-        n_threads = min(self.threads, len(jobs))
+        n_threads, beside = min(self.threads, len(jobs)), None
         if n_threads <= 1:
             run()
-            if alongside:
-                alongside[0] = alongside[0]()
+            if alongside is not None:
+                beside = alongside()
         else:
             with ThreadPoolExecutor(max_workers=n_threads) as pool:
                 futures = [pool.submit(run) for _ in range(n_threads)]
-                if alongside:
-                    alongside[0] = alongside[0]()
+                if alongside is not None:
+                    beside = alongside()
                 for f in futures:
                     f.result()  # a failed call raises here
-        return out
+        return out, beside
 
     def _case_values(self, theta: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, list]:
         """(9 x cases) every case's J, exact worst margins and soft minima at theta, and each
@@ -298,7 +315,7 @@ class GradientObjective:
         where it has just asked for the values)."""
         key = theta.tobytes()
         if self._last is None or self._last[0] != key:
-            res = self._per_case(C, [(k, "values") for k in range(len(self._case_inputs))])
+            res, _ = self._per_case(C, [(k, "values") for k in range(len(self._case_inputs))])
             V = np.array([r[0] for r in res]).T
             V.flags.writeable = False
             self._last = (key, V, [r[1:] for r in res])
@@ -316,7 +333,7 @@ class GradientObjective:
         except QuadloadError:
             return math.nan, np.full(len(SMOOTH_CONSTRAINTS), math.nan)
         V = self._case_values(theta, C)[0]
-        J, g = self._across_cases(V, V[0])
+        J, g = self._across_cases(V, V[CASE_VALUES.J])
         return J, np.append(g, stab)
 
     def _across_cases(self, V: np.ndarray, costs: np.ndarray) -> tuple[float, np.ndarray]:
@@ -326,7 +343,7 @@ class GradientObjective:
         J = 0.0
         for k in range(V.shape[1]):  # in case order, as the sum over the cases always ran
             J += float(costs[k] * self._design[k])
-        G = V[1:1 + len(KS_RHO)] * self._keep + (1.0 - self._keep) * MASKED
+        G = V[CASE_VALUES.exact] * self._keep + (1.0 - self._keep) * MASKED
         worst = np.fmin.reduce(G, axis=1)  # C's fmin, as the compiled minimum (a NaN entry is passed over)
         return J, worst - self._bounds()
 
@@ -348,7 +365,7 @@ class GradientObjective:
                 C = None
             if C is not None:
                 V = self._case_values(theta, C)[0]
-                J_exact, quiet = V[-3], V[-2]  # the last row, the finiteness sum, is tested with all of V
+                J_exact, quiet = V[CASE_VALUES.J_exact], V[CASE_VALUES.quiet]  # the finiteness sum: tested with all of V
                 if np.all(quiet > 0) and np.all(np.isfinite(V)):
                     self.exact_from_graph += 1
                     J, worst = self._across_cases(V, J_exact)
@@ -372,7 +389,7 @@ class GradientObjective:
         C = self._C(theta)
         V, trajectories = self._case_values(theta, C)
         n_g, n_cases = len(KS_RHO), V.shape[1]
-        S = V[1 + n_g:1 + 2 * n_g] * self._keep + (1.0 - self._keep) * MASKED  # the soft minima over time, masked
+        S = V[CASE_VALUES.soft] * self._keep + (1.0 - self._keep) * MASKED  # the soft minima over time, masked
         weights = np.empty((1 + n_g, n_cases))
         weights[0] = self._design
         for j, name in enumerate(KS_RHO):
@@ -390,14 +407,14 @@ class GradientObjective:
         jobs.sort(key=lambda job: -len(job[1]))  # the longest first: the threads share them out
         dcs = [np.zeros((1 + n_g, self.loop.C.size)) for _ in range(n_cases)]
         # the stability margin's differences (Python, the GIL) while the sweeps (C, GIL released) run
-        stability = [lambda: self.stability_gradient(theta)]
-        for (k, outputs), part in zip(jobs, self._per_case(C, jobs, trajectories, alongside=stability)):
+        parts, stability = self._per_case(C, jobs, trajectories, alongside=lambda: self.stability_gradient(theta))
+        for (k, outputs), part in zip(jobs, parts):
             dcs[k][list(outputs)] = part
         dC = np.hstack([weights[:, k:k + 1] * dcs[k] for k in range(n_cases)])  # (1 + 4) x (nc * cases), case by case
         dCdth = self.constants_jacobian(theta)
         D = dCdth.transpose(1, 0, 2).reshape(-1, theta.size)  # vec(C) column-major: case by case
         d = dC @ D
-        return d[0], np.vstack([d[1:], stability[0]])
+        return d[0], np.vstack([d[1:], stability])
 
     def _scenarios(self):
         seen = {}
@@ -473,8 +490,8 @@ class GradientObjective:
         task = ca.MX.sym("task", TASK_SIZE)  # R_d, k_c, hover force, weights (position, swing, effort), nominal hover force
         out = loop.period_free(y, z, cc, ca.MX.zeros(6, P), loop.own_reference(cc))  # the set point the law was built with
         y_end, z_end, Y_sub, O, S, F, dom = out[0], out[1], out[2], out[3], out[5], out[7], out[9]
-        sp, k_c, hover = task[0:3], task[3:6], task[6]
-        w_pos, w_swing, w_eff = task[7], task[8], task[9]
+        sp, k_c, hover = task[TASK.R_d], task[TASK.k_c], task[TASK.hover]
+        w_pos, w_swing, w_eff = task[TASK.w_position], task[TASK.w_swing], task[TASK.w_effort]
         t_sub = tk + dt * ca.DM(np.arange(P)).T  # times of the period's plant steps
 
         def sabs(x):
@@ -488,16 +505,16 @@ class GradientObjective:
         # the exact integrand at each plant step (|.| unsmoothed: Objective.evaluate's), the
         # period's part of the stop test, and a sum that is finite only if every entry is
         track, effort = _exact_tracking(O, t_sub, task), _exact_effort(F, task)
-        check = ca.vertcat(ca.sum2(track) + P * effort, track[0] + effort, effort,
-                           _quiet_margin(O, dom, cc[loop.C["stop_lo"]], cc[loop.C["stop_hi"]]),
-                           ca.sum1(ca.sum2(O)) + ca.sum1(ca.sum2(Y_sub)) + ca.sum1(y_end) + ca.sum1(F))
+        check = _vertcat_of(PERIOD_CHECK, integrand_sum=ca.sum2(track) + P * effort, first_integrand=track[0] + effort,
+                            effort=effort, quiet=_quiet_margin(O, dom, cc[loop.C["stop_lo"]], cc[loop.C["stop_hi"]]),
+                            finite=ca.sum1(ca.sum2(O)) + ca.sum1(ca.sum2(Y_sub)) + ca.sum1(y_end) + ca.sum1(F))
         step = ca.Function("design_period", [y, z, cc, tk, task], [y_end, z_end, ca.vertcat(stage, _worst_of(O, S, k_c, f_max)), check])
         # the trajectory's last row (t = duration): the first plant step of a period from the last
         # state, as the compiled loop computes it (the same period expression as the step's)
-        check_last = ca.vertcat(_exact_tracking(O[:, 0], tk, task),
-                                _quiet_margin(O[:, 0], dom, cc[loop.C["stop_lo"]], cc[loop.C["stop_hi"]]),
-                                ca.sum1(O[:, 0]) + ca.sum1(F))
-        last = ca.Function("design_last_row", [y, z, cc, tk, task], [_worst_of(O[:, 0], S[:, 0], task[3:6], f_max), check_last])
+        check_last = _vertcat_of(LAST_CHECK, tracking=_exact_tracking(O[:, 0], tk, task),
+                                 quiet=_quiet_margin(O[:, 0], dom, cc[loop.C["stop_lo"]], cc[loop.C["stop_hi"]]),
+                                 finite=ca.sum1(O[:, 0]) + ca.sum1(F))
+        last = ca.Function("design_last_row", [y, z, cc, tk, task], [_worst_of(O[:, 0], S[:, 0], task[TASK.k_c], f_max), check_last])
         return step, last, N
 
     @staticmethod
@@ -516,12 +533,13 @@ class GradientObjective:
         soft = ca.vertcat(*[_ks_min(M[k, :], KS_RHO[name]) for k, name in enumerate(KS_RHO)])
         # J on the trapezoid rule over the N P + 1 rows: dt (sum of every row's integrand) - dt/2 (first + last);
         # the last row (t = duration) holds the last period's force command, as the record does
-        f_first, f_end = res[3][1, 0], check_end[0] + res[3][2, N - 1]
-        J_exact = dt * (ca.sum2(res[3][0, :]) + f_end) - dt / 2 * (f_first + f_end)
-        quiet = ca.fmin(ca.mmin(res[3][3, :]), check_end[1])
-        finite = ca.sum2(res[3][4, :]) + check_end[2]
+        check, pc, lc = res[3], PERIOD_CHECK, LAST_CHECK
+        f_first, f_end = check[pc.first_integrand, 0], check_end[lc.tracking] + check[pc.effort, N - 1]
+        J_exact = dt * (ca.sum2(check[pc.integrand_sum, :]) + f_end) - dt / 2 * (f_first + f_end)
+        quiet = ca.fmin(ca.mmin(check[pc.quiet, :]), check_end[lc.quiet])
+        finite = ca.sum2(check[pc.finite, :]) + check_end[lc.finite]
         return ca.Function("design_case", [y0, z0, c, tsk], [ca.sum2(res[2][0, :]), exact, soft, res[0], res[1], M,
-                                                             ca.vertcat(J_exact, quiet, finite)])
+                                                             ca.vertcat(J_exact, quiet, finite)])  # CASE_VALUES's tail
 
     @staticmethod
     def _adjoint_function(loop, step: ca.Function, last: ca.Function, N: int, name: str, D: int) -> ca.Function:
@@ -573,14 +591,22 @@ def _exact_tracking(O, t, task):
     """Objective.evaluate's tracking integrand at each column of O (plant steps at times t [s]):
     w_pos t |R_b - R_d| + w_swing t (|alpha| + |beta|), |.| unsmoothed."""
     n = O.size2()
-    e = O[OBS.R_b, :] - ca.repmat(task[0:3], 1, n)
-    return task[7] * t * ca.sqrt(ca.sum1(e**2)) + task[8] * t * (ca.fabs(O[OBS.alpha, :]) + ca.fabs(O[OBS.beta, :]))
+    e = O[OBS.R_b, :] - ca.repmat(task[TASK.R_d], 1, n)
+    return (task[TASK.w_position] * t * ca.sqrt(ca.sum1(e**2))
+            + task[TASK.w_swing] * t * (ca.fabs(O[OBS.alpha, :]) + ca.fabs(O[OBS.beta, :])))
 
 
 def _exact_effort(F, task):
     """Objective.evaluate's effort integrand of a held force command F [N]: w_eff |F - hover e_z|^2
-    (hover: the nominal plant's, task[10], as Objective.evaluate takes it)."""
-    return task[9] * ca.sumsqr(F - ca.vertcat(0, 0, task[10]))
+    (hover: the nominal plant's, as Objective.evaluate takes it)."""
+    return task[TASK.w_effort] * ca.sumsqr(F - ca.vertcat(0, 0, task[TASK.hover_nominal]))
+
+
+def _vertcat_of(layout: Layout, **parts):
+    """The column of a layout's scalar fields, in its order, from CasADi expressions named by field."""
+    if set(parts) != set(layout.fields):
+        raise ValueError(f"layout {layout.name}: got {sorted(parts)}, expected {sorted(layout.fields)}")
+    return ca.vertcat(*(parts[f] for f in layout.fields))
 
 
 def _quiet_margin(O, dom, lo, hi):
