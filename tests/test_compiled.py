@@ -81,12 +81,17 @@ def test_compiled_matches_reference_full_cases(case, law):
     assert_same(run_scenario(sc, law), rollout(sc, law).trajectory)
 
 
-def test_virtual_machine_gives_the_compiled_answers():
-    """compile=False (CasADi's VM) runs the same Functions: the same record as compiled, <= 1e-12."""
-    sc = load_scenario("case3", ["duration_s=10.8"])
-    a, b = rollout(sc, "proposed"), rollout(sc, "proposed", compile=False)
+@pytest.mark.parametrize("case, law, seconds", [("case3", "proposed", 10.8), ("case2", "pid+cbf", 2.0)])
+def test_virtual_machine_gives_the_compiled_answers(case, law, seconds):
+    """compile=False (CasADi's VM) runs the same Functions: the same record as compiled, to the bit.
+    (With GCC 12's SLP vectorizer free to form vfmaddsub, as -ffp-contract=off alone left it, these
+    were 3e-14 apart: toolkit.codegen.NO_FUSED_FLAGS.)"""
+    sc = load_scenario(case, [f"duration_s={seconds}"])
+    a, b = rollout(sc, law), rollout(sc, law, compile=False)
     assert (a.engine, b.engine) == ("compiled", "casadi-vm")
-    assert_same(a.trajectory, b.trajectory, tol=1e-12)
+    assert_same(a.trajectory, b.trajectory, tol=0.0)
+    for name in ("state", "obs", "force_command", "rotor_command"):  # and the signs of zeros, NaN where NaN
+        assert np.array_equal(getattr(a.trajectory, name).view(np.uint64), getattr(b.trajectory, name).view(np.uint64)), name
 
 
 @pytest.mark.parametrize("overrides, disturbance, law, status, words", [

@@ -4,13 +4,15 @@ compiled closed loop, the NMPC and the tuning share.
 * **compiler**: ``$QUADLOAD_CC``, else ``$CC``, else ``gcc``; a multi-word command is split like a
   shell does (``QUADLOAD_CC="ccache gcc"``) and a leading ``~`` is expanded.
 * **flags**: :data:`CFLAGS`. No ``-ffast-math``: NaN tests and IEEE semantics are part of the
-  loops. ``-ffp-contract=off``: no fused multiply-adds, so compiled code computes what CasADi's
-  virtual machine computes, to the bit; ``-march=native`` still vectorises for this CPU (a 30 s
-  Case 1 closed loop: 35.7 ms against 36.5 ms without it, 33.8 ms with fusion allowed, here).
+  loops. ``-ffp-contract=off`` and, on x86-64, ``-mno-fma`` (:data:`NO_FUSED_FLAGS`: GCC 12's SLP
+  vectorizer formed ``vfmaddsub`` despite the first): no fused multiply-adds, so compiled code
+  computes what CasADi's virtual machine computes, to the bit (tests/test_compiled.py);
+  ``-march=native`` still vectorises for this CPU (a 30 s Case 1 closed loop: 35.7 ms against
+  36.5 ms without it, 33.8 ms with fusion allowed, here).
   ``-fno-semantic-interposition``: CasADi's runtime helpers (``casadi_fmax``, ``casadi_sq``, ...) are
   external functions, which ``-fPIC`` alone may not inline (a library loaded later could replace
-  them); nothing replaces them here, so calls to them inline (a file cut into units, below, compiles
-  without it: there it made the units' results differ from the whole file's). With :data:`MINMAX_PRELUDE` (below)
+  them); nothing replaces them here, so calls to them inline (in a file cut into units, below, too).
+  With :data:`MINMAX_PRELUDE` (below)
   a 20 s multibody rollout's compiled loop ran in 0.87-0.92 of its time (``pid+cbf``, ``proposed``,
   ``pid``, the same numbers to the bit: ``python examples/compiled_flags.py``).
 * **fmax and fmin inline**: the helpers call C's ``fmax``/``fmin`` (a filtered law's CBF QP ~700
@@ -81,7 +83,15 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 fcntl = None if sys.platform == "win32" else importlib.import_module("fcntl")
 CACHE_ENV, COMPILER_ENV = "QUADLOAD_CACHE", "QUADLOAD_CC"
 DEFAULT_CACHE = REPO_ROOT / ".cache" / "quadload"
-CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-semantic-interposition", "-fPIC", "-shared")
+# x86-64: no fused multiply-add instructions at all. -ffp-contract=off alone stops GCC fusing a * b + c, but
+# GCC 12's SLP vectorizer still formed vfmaddsub / vfmsubadd (one rounding for a multiply and an alternating
+# add / subtract) out of the generated code, and where it did depended on inlining: compiled loops were 3e-14 to
+# 2e-13 off CasADi's virtual machine over 11 s, and a file cut into units off the whole file's (measured; the
+# same class as https://github.com/erincatto/box2d/issues/1086). The scalar code never used FMA, so nothing is
+# slower (0.99 of the loop's time). Other machines' FMA is part of their base ISA: there the test holds it.
+NO_FUSED_FLAGS = ("-mno-fma", "-mno-fma4") if platform.machine() in ("x86_64", "AMD64") else ()
+CFLAGS = ("-O3", "-march=native", *NO_FUSED_FLAGS, "-ffp-contract=off", "-fno-math-errno", "-fno-semantic-interposition",
+          "-fPIC", "-shared")
 CODEGEN_VERSION = "4"  # bump when the way artifacts are built changes (the key then changes with it)
 # a generated file above SPLIT_BYTES is compiled as translation units of about UNIT_BYTES of Functions
 # each, side by side (:func:`split_units`): the design graph's 2.7 MB compiled in 41 s of one core,
@@ -333,10 +343,10 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
                 for u, text in enumerate(units):
                     (Path(tmp) / f"{prefix}_u{u}.c").write_text(text)
                     objects.append(str(Path(tmp) / f"{prefix}_u{u}.o"))
-                # units without -fno-semantic-interposition: with it, the functions a unit exports to the others
-                # become inlinable in their own unit and a split loop's trajectory moved by 4e-14 (Case 3, proposed)
-                # from the whole file's, which it equals without it (tests/test_codegen_units.py)
-                compile_only = [f for f in flags if f not in ("-shared", "-fno-semantic-interposition")]
+                # the units inline differently from the whole file (what a unit exports to the others is inlinable
+                # in its own unit): the same numbers only because no flag lets GCC fuse (NO_FUSED_FLAGS;
+                # tests/test_codegen_units.py holds split and whole files equal)
+                compile_only = [f for f in flags if f != "-shared"]
                 largest_first = sorted(range(len(units)), key=lambda u: -len(units[u]))  # the longest compiles start first
                 steps = [[[*cmd, *compile_only, "-c", str(Path(tmp) / f"{prefix}_u{u}.c"), "-o", objects[u]] for u in largest_first],
                          [[*cmd, *cflags, *objects, "-o", str(partial), "-lm"]]]  # linking: no prelude
