@@ -325,3 +325,28 @@ def test_gains_set_on_edited_tables_alone_equal_a_full_validation(controller):
         pytest.fail("the proposed law's design vector has no inner-loop gain")
     with pytest.raises(QuadloadError, match="inner_loop|k_"):
         with_theta(sc, spec, bad)
+
+
+def test_the_compiled_design_graph_is_the_virtual_machines_to_the_bit():
+    """The live tuning's graph (its rollout values, exact re-check numbers and adjoint gradients),
+    compiled (a file above toolkit.codegen.SPLIT_BYTES: as translation units), against CasADi's virtual machine at two seeded gain vectors:
+    equal to the bit. (Before toolkit.codegen.NO_FUSED_FLAGS they were 8e-12 apart on the default
+    table: GCC's vectorizer fused multiplies and adds.)"""
+    from toolkit.tuning.gradient import GradientObjective
+    from toolkit.tuning.objective import Objective
+    from toolkit.tuning.spec import design_spec
+
+    sc = load_scenario("case1", ['design.scenarios=["case1"]', "design.perturbations=0", "design.duration_s=6"])
+    spec = design_spec(sc, "proposed")
+    compiled, vm = GradientObjective(Objective(sc, spec)), GradientObjective(Objective(sc, spec), compile=False)
+    if compiled.compile_info is None or not compiled.compile_info.compiled:
+        pytest.skip("no compiler here")
+    lo, hi = spec.bounds()
+    rng = np.random.default_rng(3)
+    for _ in range(2):
+        theta = np.clip(spec.start() + 0.01 * rng.uniform(-1, 1, spec.size) * (hi - lo), lo, hi)
+        a = np.concatenate([[compiled.values(theta)[0]], compiled.values(theta)[1], compiled.gradients(theta)[0],
+                            compiled.gradients(theta)[1].ravel(), compiled.exact(theta)[1]])
+        b = np.concatenate([[vm.values(theta)[0]], vm.values(theta)[1], vm.gradients(theta)[0],
+                            vm.gradients(theta)[1].ravel(), vm.exact(theta)[1]])
+        assert np.array_equal(a.view(np.uint64), b.view(np.uint64)), np.abs(a - b).max()
