@@ -255,8 +255,8 @@ class GradientObjective:
     def _per_case(self, C: np.ndarray, jobs: list[tuple[int, object]], trajectories: list | None = None,
                   alongside: Callable[[], object] | None = None) -> tuple[list, object]:
         """Case outputs at loop constants C (nc x cases), one per job (case k, what): "values":
-        ((J, exact worst margins, soft minima) (9,), and the trajectory (Y, Z, M) the adjoint
-        needs); a tuple of output indices (0: J, 1-4: the soft minima; 1 or all 5 of them):
+        (:data:`CASE_VALUES`: J, the exact worst margins, their soft minima, the exact re-check's
+        numbers) and the trajectory (Y, Z, M) the adjoint needs; a tuple of output indices (0: J, 1-4: the soft minima; 1 or all 5 of them):
         their derivatives d/dc (len x nc) by an adjoint sweep over ``trajectories[k]``. The jobs
         run on :attr:`threads` threads, each with its own callers (work arrays). Returns the
         results in job order and what ``alongside()`` returned (None without it): a function called
@@ -310,7 +310,7 @@ class GradientObjective:
         return out, beside
 
     def _case_values(self, theta: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, list]:
-        """(9 x cases) every case's J, exact worst margins and soft minima at theta, and each
+        """(CASE_VALUES.size x cases) every case's values (:data:`CASE_VALUES`) at theta, and each
         case's trajectory (Y, Z, M) (the last theta's are kept: SLSQP asks for the gradient
         where it has just asked for the values)."""
         key = theta.tobytes()
