@@ -4,7 +4,7 @@ compiled closed loop, the NMPC and the tuning share.
 * **compiler**: ``$QUADLOAD_CC``, else ``$CC``, else ``gcc``; a multi-word command is split like a
   shell does (``QUADLOAD_CC="ccache gcc"``) and a leading ``~`` is expanded.
 * **flags**: :data:`CFLAGS`. No ``-ffast-math``: NaN tests and IEEE semantics are part of the
-  loops. ``-ffp-contract=off`` and, on x86-64, ``-mno-fma`` (:data:`NO_FUSED_FLAGS`: GCC 12's SLP
+  loops. ``-ffp-contract=off`` and, on x86-64, ``-mno-fma`` etc. (:data:`NO_FUSED_FLAGS`: GCC 12's SLP
   vectorizer formed ``vfmaddsub`` despite the first): no fused multiply-adds, so compiled code
   computes what CasADi's virtual machine computes, to the bit (tests/test_compiled.py);
   ``-march=native`` still vectorises for this CPU (a 30 s Case 1 closed loop: 35.7 ms against
@@ -88,8 +88,10 @@ DEFAULT_CACHE = REPO_ROOT / ".cache" / "quadload"
 # add / subtract) out of the generated code, and where it did depended on inlining: compiled loops were 3e-14 to
 # 2e-13 off CasADi's virtual machine over 11 s, and a file cut into units off the whole file's (measured; the
 # same class as https://github.com/erincatto/box2d/issues/1086). The scalar code never used FMA, so nothing is
-# slower (0.99 of the loop's time). Other machines' FMA is part of their base ISA: there the test holds it.
-NO_FUSED_FLAGS = ("-mno-fma", "-mno-fma4") if platform.machine() in ("x86_64", "AMD64") else ()
+# slower (0.99 of the loop's time). AVX-512 brings its own fused instructions, which -mno-fma leaves on (gcc -S
+# of substep_free for -march=skylake-avx512 -mno-fma: two vfmaddsub; with -mno-avx512f none). Other machines'
+# FMA is part of their base ISA: there the tests that hold compiled code to the VM say whether it fuses.
+NO_FUSED_FLAGS = ("-mno-fma", "-mno-fma4", "-mno-avx512f") if platform.machine() in ("x86_64", "AMD64") else ()
 CFLAGS = ("-O3", "-march=native", *NO_FUSED_FLAGS, "-ffp-contract=off", "-fno-math-errno", "-fno-semantic-interposition",
           "-fPIC", "-shared")
 CODEGEN_VERSION = "4"  # bump when the way artifacts are built changes (the key then changes with it)
