@@ -329,9 +329,9 @@ def test_gains_set_on_edited_tables_alone_equal_a_full_validation(controller):
 
 def test_the_compiled_design_graph_is_the_virtual_machines_to_the_bit():
     """The live tuning's graph (its rollout values, exact re-check numbers and adjoint gradients),
-    compiled (a file above toolkit.codegen.SPLIT_BYTES: as translation units), against CasADi's virtual machine at two seeded gain vectors:
-    equal to the bit. (Before toolkit.codegen.NO_FUSED_FLAGS they were 8e-12 apart on the default
-    table: GCC's vectorizer fused multiplies and adds.)"""
+    compiled (2.8 MB of C, above toolkit.codegen.SPLIT_BYTES: as translation units), against CasADi's
+    virtual machine at two seeded gain vectors: equal to the bit. (Before toolkit.codegen.NO_FUSED_FLAGS
+    they were 2.8e-13 apart here: GCC's vectorizer fused multiplies and adds.)"""
     from toolkit.tuning.gradient import GradientObjective
     from toolkit.tuning.objective import Objective
     from toolkit.tuning.spec import design_spec
