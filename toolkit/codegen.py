@@ -306,20 +306,19 @@ def compile_functions(functions: Sequence[ca.Function], stem: str, directory: Pa
         return fallback(reason, f"{reason}: {stem} runs uncompiled on CasADi's virtual machine (slower)")
     # one compiler per artifact across processes: a second one (a Dask worker, the demo's prefetch) waits,
     # then loads what the first wrote; the wait says so (a compile can take a minute)
-    waiting: list[float] = []
+    progress, waiting = show_progress(), []
 
     def announce_wait() -> None:
         waiting.append(time.perf_counter())
-        if show_progress():
+        if progress:
             print(f"quadload: waiting for another process compiling {stem} ...", end="", file=sys.stderr, flush=True)
 
     with artifact_lock(directory / f".{prefix}.lock", on_wait=announce_wait):
-        if waiting and show_progress():
+        if waiting and progress:
             print(f" {time.perf_counter() - waiting[0]:.1f} s", file=sys.stderr, flush=True)
         if so.is_file():
             return Artifact(so, key, prefix, 0.0, time.perf_counter() - t0, True)
         t_cc = time.perf_counter()
-        progress = show_progress()
         if progress:
             print(f"quadload: compiling {stem} ({' '.join(cmd)}) ...", end="", file=sys.stderr, flush=True)
         with tempfile.TemporaryDirectory(dir=directory, prefix=f".{stem}-") as tmp:
